@@ -1,0 +1,111 @@
+"""Benchmark: one plant step (forward dynamics + integrator) inside lax.scan, against MuJoCo C.
+
+Prints steps/s for batch 1 and 1024 of our step and of `mujoco.rollout` on the MJCF of the same
+arm (same integrator, same time step), run in the same process, with compile time apart, and
+the ratio ours / MuJoCo. Run on one core for the single-core figures:
+
+    taskset -c 0 .venv/bin/python benchmarks/plant.py            # CPU, one core
+    .venv/bin/python benchmarks/plant.py --json results/bench/plant_cpu.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import marse_jax as mj  # noqa: E402
+
+
+def bench_ours(params, batch, n_steps, method, dtype, repeats=3):
+    p = jax.tree.map(lambda x: x.astype(dtype), mj.ideal(params))
+    h = 1e-3
+    tau = jnp.zeros((batch, 7), dtype)
+    q0 = jnp.tile(jnp.array([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2], dtype), (batch, 1))
+    qd0 = jnp.zeros_like(q0)
+    stepper = jax.vmap(lambda q, qd, u: mj.step(p, q, qd, u, h, method=method))
+
+    def run(q, qd):
+        def body(c, _):
+            return stepper(*c, tau), None
+
+        return jax.lax.scan(body, (q, qd), None, length=n_steps)[0]
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(run).lower(q0, qd0).compile()
+    t_compile = time.perf_counter() - t0
+    jax.block_until_ready(compiled(q0, qd0))
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(q0, qd0))
+        best = min(best, time.perf_counter() - t0)
+    assert np.isfinite(np.asarray(out[0])).all()
+    return {"steps_per_s": batch * n_steps / best, "compile_s": t_compile, "run_s": best}
+
+
+def bench_mujoco(params, batch, n_steps, integrator, nthread, repeats=3):
+    import mujoco
+    from mujoco import rollout
+
+    model = mujoco.MjModel.from_xml_string(mj.to_mjcf(mj.ideal(params), integrator=integrator))
+    datas = [mujoco.MjData(model) for _ in range(nthread)]
+    state = np.zeros(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    d = datas[0]
+    d.qpos[:] = [0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2]
+    mujoco.mj_getState(model, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    init = np.tile(state, (batch, 1))
+    ctrl = np.zeros((batch, n_steps, model.nu))
+    rollout.rollout(model, datas, init, ctrl)  # warm-up (thread pool, allocation)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        rollout.rollout(model, datas, init, ctrl)
+        best = min(best, time.perf_counter() - t0)
+    return {"steps_per_s": batch * n_steps / best, "run_s": best, "threads": nthread}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=2000, help="scan length per rollout")
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 1024])
+    ap.add_argument("--method", choices=["rk4", "euler"], default="rk4")
+    ap.add_argument("--json", help="also write the results to this JSON file")
+    args = ap.parse_args(argv)
+    params = mj.etsmarse_params()
+    mj_integrator = {"rk4": "RK4", "euler": "Euler"}[args.method]
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    print(f"# plant step benchmark: {args.method}, h = 1 ms, {args.steps} steps per rollout")
+    print(f"# jax {jax.__version__} on {jax.devices()[0].platform} ({jax.devices()[0].device_kind}), "
+          f"{cores} usable core(s), {platform.processor() or platform.machine()}")
+    rows = []
+    for batch in args.batches:
+        n = max(args.steps // max(1, batch // 64), 50)  # keep large batches short
+        ref = bench_mujoco(params, batch, n, mj_integrator, nthread=1 if batch == 1 else cores)
+        row = {"batch": batch, "steps": n, "mujoco": ref}
+        line = f"batch {batch:6d}: MuJoCo C {ref['steps_per_s']:10.3e} steps/s ({ref['threads']} thr)"
+        for dtype in (jnp.float64, jnp.float32):
+            r = bench_ours(params, batch, n, args.method, dtype)
+            row[jnp.dtype(dtype).name] = r
+            line += (f" | ours {jnp.dtype(dtype).name} {r['steps_per_s']:10.3e} steps/s "
+                     f"(x{r['steps_per_s'] / ref['steps_per_s']:.2f}, compile {r['compile_s']:.2f} s)")
+        print(line, flush=True)
+        rows.append(row)
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        meta = {"jax": jax.__version__, "device": str(jax.devices()[0]), "cores": cores, "method": args.method}
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump({"meta": meta, "rows": rows}, f, indent=1)
+        os.replace(tmp, args.json)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,283 @@
+"""Rigid-body kinematics and dynamics of the ETS-MARSE arm (eqs 1-3), modified DH.
+
+All functions are pure, ``jit``/``vmap``/``grad``-able, and follow the dtype of ``params``.
+Bias forces use the recursive Newton-Euler algorithm in Craig's modified-DH form (outward velocity
+and acceleration pass, inward force pass); the mass matrix is the same map from unit joint
+accelerations to torques; forward dynamics is an unrolled Cholesky solve of the two.
+
+Eq (2):  M(q) qdd + C(q, qd) qd + G(q) + F(q, qd) + E(t) = tau.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .params import N_JOINTS, ArmParams
+
+
+def link_transforms(params: ArmParams, q):
+    """Per-joint rotation R_{i-1,i} (7, 3, 3) and origin p_{i-1,i} (7, 3) of frame i in frame i-1.
+
+    Table 2: frame i = frame i-1 . RotX(alpha_{i-1}) . TransX(a_{i-1}) . RotZ(theta_i) . TransZ(d_i).
+    """
+    th = q + params.theta_offset
+    ca, sa = jnp.cos(params.alpha), jnp.sin(params.alpha)
+    ct, st = jnp.cos(th), jnp.sin(th)
+    zero, one = jnp.zeros_like(th), jnp.ones_like(th)
+    # RotX(alpha) @ RotZ(theta)
+    R = jnp.stack(
+        [
+            jnp.stack([ct, -st, zero], -1),
+            jnp.stack([ca * st, ca * ct, -sa], -1),
+            jnp.stack([sa * st, sa * ct, ca * one], -1),
+        ],
+        -2,
+    )
+    p = jnp.stack([params.a * one, -sa * params.d, ca * params.d], -1)
+    return R, p
+
+
+def forward_kinematics(params: ArmParams, q):
+    """World (base-frame) 4x4 poses of link frames 1..7, shape (7, 4, 4)."""
+    R, p = link_transforms(params, q)
+    Rw, pw = jnp.eye(3, dtype=R.dtype), jnp.zeros(3, dtype=R.dtype)
+    poses = []
+    for i in range(N_JOINTS):
+        pw = pw + Rw @ p[i]
+        Rw = Rw @ R[i]
+        top = jnp.concatenate([Rw, pw[:, None]], axis=1)
+        bottom = jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype=R.dtype)
+        poses.append(jnp.concatenate([top, bottom], axis=0))
+    return jnp.stack(poses)
+
+
+def jacobian(params: ArmParams, q):
+    """Geometric Jacobian (6, 7) of frame 7's origin in the base frame: rows [linear; angular]."""
+    T = forward_kinematics(params, q)
+    z = T[:, :3, 2]  # joint axes in the base frame
+    o = T[:, :3, 3]  # joint origins (the joint rotates frame i about its own z at its origin)
+    lin = jnp.cross(z, o[-1] - o)
+    return jnp.concatenate([lin.T, z.T], axis=0)
+
+
+def ik_velocity(params: ArmParams, q, xdot, damping=0.0):
+    """Joint velocity for a Cartesian twist ``xdot`` (6,) [v; w], eq (1): J^T (J J^T)^-1 xdot.
+
+    ``damping`` > 0 gives the damped least-squares form J^T (J J^T + damping^2 I)^-1, which stays
+    bounded near singularities (``damping=0`` is the paper's pseudo-inverse).
+    """
+    J = jacobian(params, q)
+    A = J @ J.T + damping**2 * jnp.eye(6, dtype=J.dtype)
+    return J.T @ jnp.linalg.solve(A, xdot)
+
+
+# ---- Newton-Euler on scalars -------------------------------------------------------------------
+# The recursions below hold every 3-vector as a tuple of 3 scalar arrays and every rotation as a
+# tuple of 9: the whole computation is then elementwise arithmetic, which XLA fuses into a few
+# kernels (per-op dispatch, not FLOPs, is what a 7-link arm costs on a CPU), and which ``vmap``
+# turns into SIMD over the batch. ``benchmarks/plant.py`` measures the effect.
+
+
+def _is0(x):
+    return isinstance(x, float) and x == 0.0
+
+
+def _mul(a, b):  # product that drops structural (Python-float) zeros and ones at trace time
+    if _is0(a) or _is0(b):
+        return 0.0
+    if isinstance(a, float) and a == 1.0:
+        return b
+    if isinstance(b, float) and b == 1.0:
+        return a
+    return a * b
+
+
+def _sum(terms):
+    terms = [t for t in terms if not _is0(t)]
+    if not terms:
+        return 0.0
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
+def _neg(x):
+    return 0.0 if _is0(x) else -x
+
+
+def _cross(a, b):
+    return tuple(
+        _sum([_mul(a[j], b[k]), _neg(_mul(a[k], b[j]))]) for j, k in ((1, 2), (2, 0), (0, 1))
+    )
+
+
+def _add(*vs):
+    return tuple(_sum(c) for c in zip(*vs))
+
+
+def _mv(R, v):  # R v, R as row-major 9-tuple
+    return tuple(_sum([_mul(R[3 * r + k], v[k]) for k in range(3)]) for r in range(3))
+
+
+def _mtv(R, v):  # R^T v
+    return tuple(_sum([_mul(R[3 * k + c], v[k]) for k in range(3)]) for c in range(3))
+
+
+def _scal(s, v):
+    return tuple(_mul(s, c) for c in v)
+
+
+def _links(params: ArmParams, q):
+    """Per link: R_{i-1,i} (9-tuple), p_{i-1,i}, com, inertia (9-tuple), mass, as scalars."""
+    th = q + params.theta_offset
+    ct, st = jnp.cos(th), jnp.sin(th)
+    ca, sa = jnp.cos(params.alpha), jnp.sin(params.alpha)
+    out = []
+    for i in range(N_JOINTS):
+        R = (ct[i], -st[i], 0.0, ca[i] * st[i], ca[i] * ct[i], -sa[i], sa[i] * st[i], sa[i] * ct[i], ca[i])
+        p = (params.a[i], -sa[i] * params.d[i], ca[i] * params.d[i])
+        c = tuple(params.com[i, k] for k in range(3))
+        I = tuple(params.inertia[i, r, k] for r in range(3) for k in range(3))
+        out.append((R, p, c, I, params.mass[i]))
+    # Materialise the per-link scalars: without this barrier XLA fuses them into every consumer
+    # and recomputes them there (measured: the mass matrix 15x slower).
+    return jax.lax.optimization_barrier(out)
+
+
+def _newton_euler(links, qd, qdd, g, first=0):
+    """Craig's modified-DH Newton-Euler (eqs 6.45-6.53): joint torques for (qd, qdd) under
+    base acceleration -g. ``qd``/``qdd`` are sequences of scalars (None: zero). Links before
+    ``first`` are at rest (used for the mass-matrix columns)."""
+    zero = 0.0
+    w = wd = (zero, zero, zero)
+    vd = tuple(x if _is0(x) else -x for x in g)
+    FN = [None] * N_JOINTS
+    for i in range(first, N_JOINTS):
+        R, p, c, I, m = links[i]
+        vd = _mtv(R, _add(_cross(wd, p), _cross(w, _cross(w, p)), vd))
+        w_in = _mtv(R, w)
+        wz = (zero, zero, zero if qd is None else qd[i])
+        w = _add(w_in, wz)
+        wd = _add(_mtv(R, wd), _cross(w_in, wz), (zero, zero, zero if qdd is None else qdd[i]))
+        vdc = _add(_cross(wd, c), _cross(w, _cross(w, c)), vd)
+        F = _scal(m, vdc)
+        N = _add(_mv(I, wd), _cross(w, _mv(I, w)))
+        FN[i] = (F, N)
+    tau = [None] * N_JOINTS
+    f = n = None
+    for i in reversed(range(N_JOINTS)):
+        R, p, c, I, m = links[i]
+        F, N = FN[i] if i >= first else ((zero,) * 3, (zero,) * 3)
+        n_i = _add(N, _cross(c, F))
+        f_i = F
+        if f is not None:
+            Rc, pc = links[i + 1][0], links[i + 1][1]
+            f_child = _mv(Rc, f)
+            n_i = _add(n_i, _mv(Rc, n), _cross(pc, f_child))
+            f_i = _add(f_i, f_child)
+        f, n = f_i, n_i
+        tau[i] = n[2]
+    return tau
+
+
+def _mass_matrix_entries(links):
+    """M as a 7x7 nested list of scalars: column j is the Newton-Euler torque of qdd = e_j with
+    zero velocity and gravity (links before j stay at rest, so their outward pass is skipped).
+
+    (A composite-rigid-body version has a third of the FLOPs but measured no faster here: at this
+    size XLA's kernel count, not arithmetic, sets the time.)
+    """
+    cols = []
+    for j in range(N_JOINTS):
+        e = [0.0] * N_JOINTS
+        e[j] = 1.0
+        cols.append(_newton_euler(links, None, e, (0.0, 0.0, 0.0), first=j))
+    # Symmetric by construction up to rounding; take the lower triangle for both halves.
+    return [[cols[min(i, j)][max(i, j)] for j in range(N_JOINTS)] for i in range(N_JOINTS)]
+
+
+def _cholesky_solve(M, b):
+    """Solve M x = b for SPD M (nested lists of scalars) by an unrolled Cholesky factorisation."""
+    n = len(b)
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = M[j][j] - _sum([L[j][k] * L[j][k] for k in range(j)])
+        L[j][j] = jnp.sqrt(s)
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, n):
+            L[i][j] = (M[i][j] - _sum([L[i][k] * L[j][k] for k in range(j)])) * inv
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - _sum([L[i][k] * y[k] for k in range(i)])) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - _sum([L[k][i] * x[k] for k in range(i + 1, n)])) / L[i][i]
+    return x
+
+
+def _stack_matrix(rows):
+    flat = [x for row in rows for x in row]
+    return jnp.stack(jnp.broadcast_arrays(*flat)).reshape(len(rows), len(rows[0]), *jnp.shape(flat[0]))
+
+
+def _split(v):
+    return [v[i] for i in range(N_JOINTS)]
+
+
+def _g(params):
+    return tuple(params.gravity[k] for k in range(3))
+
+
+def inverse_dynamics(params: ArmParams, q, qd, qdd):
+    """tau = M(q) qdd + C(q, qd) qd + G(q) of eq (2), without friction or disturbance."""
+    return jnp.stack(_newton_euler(_links(params, q), _split(qd), _split(qdd), _g(params)))
+
+
+def bias_forces(params: ArmParams, q, qd):
+    """C(q, qd) qd + G(q) (eq 2, no friction)."""
+    return jnp.stack(_newton_euler(_links(params, q), _split(qd), None, _g(params)))
+
+
+def gravity_torques(params: ArmParams, q):
+    """G(q) of eq (2)."""
+    return jnp.stack(_newton_euler(_links(params, q), None, None, _g(params)))
+
+
+def mass_matrix(params: ArmParams, q):
+    """Joint-space inertia M(q) (7, 7) of eq (2), symmetric positive definite."""
+    return _stack_matrix(_mass_matrix_entries(_links(params, q)))
+
+
+def dynamics_terms(params: ArmParams, q, qd):
+    """(M(q), C(q, qd) qd + G(q)) in one pass over the links (what a controller step needs)."""
+    links = _links(params, q)
+    M = _mass_matrix_entries(links)
+    b = _newton_euler(links, _split(qd), None, _g(params))
+    return _stack_matrix(M), jnp.stack(b)
+
+
+def forward_dynamics(params: ArmParams, q, qd, tau):
+    """qdd = M(q)^-1 (tau - C qd - G), eq (3), by an unrolled Cholesky solve."""
+    links = _links(params, q)
+    b = _newton_euler(links, _split(qd), None, _g(params))
+    rhs = [tau[i] - b[i] for i in range(N_JOINTS)]
+    return jnp.stack(_cholesky_solve(_mass_matrix_entries(links), rhs))
+
+
+def solve_spd(A, b):
+    """x = A^-1 b for a 7x7 symmetric positive definite A, by the same unrolled Cholesky."""
+    rows = [[A[i, j] for j in range(A.shape[1])] for i in range(A.shape[0])]
+    return jnp.stack(_cholesky_solve(rows, [b[i] for i in range(b.shape[0])]))
+
+
+def kinetic_energy(params: ArmParams, q, qd):
+    """0.5 qd^T M(q) qd."""
+    return 0.5 * qd @ mass_matrix(params, q) @ qd
+
+
+def potential_energy(params: ArmParams, q):
+    """-sum_i m_i g . p_ci(q): potential of gravity, zero at the base origin."""
+    T = forward_kinematics(params, q)
+    pc = T[:, :3, 3] + jnp.einsum("iab,ib->ia", T[:, :3, :3], params.com)
+    return -jnp.sum(params.mass * (pc @ params.gravity))

@@ -1,0 +1,204 @@
+"""The arm model against independent references: MuJoCo, Lagrangian identities, finite differences."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import marse_jax as mj
+
+N_STATES = 100
+TOL_MUJOCO = 1e-10
+
+
+def _params(with_person: bool):
+    p = mj.etsmarse_params()
+    return mj.add_human_arm(p, 75.0) if with_person else p
+
+
+def _mujoco(p):
+    m = mujoco.MjModel.from_xml_string(mj.to_mjcf(p))
+    return m, mujoco.MjData(m)
+
+
+def _states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-np.pi, np.pi, (n, 7)), rng.uniform(-3.0, 3.0, (n, 7))
+
+
+@pytest.mark.parametrize("with_person", [False, True])
+def test_mass_matrix_and_bias_match_mujoco(with_person):
+    p = _params(with_person)
+    m, d = _mujoco(p)
+    qs, qds = _states(N_STATES)
+    M_ours = jax.jit(jax.vmap(mj.mass_matrix, (None, 0)))(p, qs)
+    b_ours = jax.jit(jax.vmap(mj.bias_forces, (None, 0, 0)))(p, qs, qds)
+    err_M = err_b = 0.0
+    for k in range(N_STATES):
+        d.qpos[:], d.qvel[:] = qs[k], qds[k]
+        mujoco.mj_forward(m, d)
+        M_ref = np.zeros((7, 7))
+        mujoco.mj_fullM(m, d, M_ref)
+        err_M = max(err_M, np.abs(M_ref - M_ours[k]).max())
+        err_b = max(err_b, np.abs(d.qfrc_bias - b_ours[k]).max())
+    assert err_M <= TOL_MUJOCO, f"mass_matrix differs from MuJoCo mj_fullM by {err_M:.3e}"
+    assert err_b <= TOL_MUJOCO, f"bias_forces differs from MuJoCo qfrc_bias by {err_b:.3e}"
+
+
+def test_forward_kinematics_and_dynamics_match_mujoco():
+    p = _params(True)
+    m, d = _mujoco(p)
+    qs, qds = _states(20, seed=1)
+    taus = np.random.default_rng(2).normal(0, 5, (20, 7))
+    for q, qd, tau in zip(qs, qds, taus):
+        d.qpos[:], d.qvel[:], d.qfrc_applied[:] = q, qd, tau
+        mujoco.mj_forward(m, d)
+        T = np.asarray(mj.forward_kinematics(p, q))
+        np.testing.assert_allclose(T[:, :3, 3], d.xpos[1:], atol=1e-12, err_msg="link origins")
+        np.testing.assert_allclose(T[:, :3, :3].reshape(7, 9), d.xmat[1:], atol=1e-12, err_msg="link rotations")
+        qdd = np.asarray(mj.forward_dynamics(p, q, qd, tau))
+        np.testing.assert_allclose(qdd, d.qacc, rtol=1e-8, atol=1e-8, err_msg="forward_dynamics vs qacc")
+        np.testing.assert_allclose(mj.inverse_dynamics(p, q, qd, qdd), tau, atol=1e-9, err_msg="ID(FD(tau))")
+
+
+@pytest.mark.parametrize("with_person", [False, True])
+def test_mass_matrix_symmetric_positive_definite(with_person):
+    p = _params(with_person)
+    qs, _ = _states(500, seed=3)
+    M = np.asarray(jax.vmap(mj.mass_matrix, (None, 0))(p, qs))
+    assert np.abs(M - np.swapaxes(M, 1, 2)).max() < 1e-14
+    eig_min = np.linalg.eigvalsh(M).min()
+    assert eig_min > 1e-6, f"M(q) not positive definite: smallest eigenvalue {eig_min:.3e}"
+
+
+def _coriolis_matrix(p, q, qd):
+    """C(q, qd) from Christoffel symbols of M (Lagrangian mechanics, independent of RNEA)."""
+    dM = jax.jacfwd(mj.mass_matrix, argnums=1)(p, q)  # dM[i, j, k] = dM_ij / dq_k
+    gamma = 0.5 * (dM + jnp.transpose(dM, (0, 2, 1)) - jnp.transpose(dM, (2, 0, 1)))
+    return jnp.einsum("ijk,k->ij", gamma, qd)
+
+
+def test_coriolis_from_christoffel_and_skew_symmetry():
+    p = _params(True)
+    qs, qds = _states(20, seed=4)
+    for q, qd in zip(qs, qds):
+        q, qd = jnp.asarray(q), jnp.asarray(qd)
+        C = _coriolis_matrix(p, q, qd)
+        Cqd_rnea = mj.bias_forces(p, q, qd) - mj.gravity_torques(p, q)
+        np.testing.assert_allclose(C @ qd, Cqd_rnea, atol=1e-10, err_msg="C(q,qd) qd vs Newton-Euler")
+        Mdot = jax.jvp(lambda x: mj.mass_matrix(p, x), (q,), (qd,))[1]
+        S = Mdot - 2 * C
+        assert np.abs(S + S.T).max() < 1e-10, "Mdot - 2C is not skew-symmetric"
+
+
+def test_gravity_is_gradient_of_potential():
+    p = _params(True)
+    qs, _ = _states(20, seed=5)
+    for q in qs:
+        dU = jax.grad(mj.potential_energy, argnums=1)(p, jnp.asarray(q))
+        np.testing.assert_allclose(mj.gravity_torques(p, q), dU, atol=1e-12)
+
+
+def test_passive_arm_conserves_energy_rk4():
+    """Frictionless, unforced: T + U is constant up to RK4's truncation error, which must shrink
+    like h^4 (a modelling error such as a non-conservative term would not shrink with h)."""
+    p = mj.ideal(_params(True))
+    q0 = jnp.array([0.5, 0.8, -0.3, 1.0, 0.2, -0.1, 0.3])
+    qd0 = jnp.array([0.5, -0.5, 1.0, 0.0, 0.5, 1.0, -1.0])
+    energy = lambda q, qd: mj.kinetic_energy(p, q, qd) + mj.potential_energy(p, q)
+    zero = jnp.zeros(7)
+    E0 = float(energy(q0, qd0))
+
+    def drift(h):
+        def body(carry, _):
+            q, qd = mj.step(p, *carry, zero, h, method="rk4")
+            return (q, qd), energy(q, qd)
+
+        _, E = jax.jit(lambda c: jax.lax.scan(body, c, None, length=round(10.0 / h)))((q0, qd0))
+        assert np.isfinite(np.asarray(E)).all()
+        return float(np.abs(np.asarray(E) - E0).max())
+
+    d1, d2 = drift(1e-3), drift(2e-3)
+    scale = abs(E0) + abs(float(mj.potential_energy(p, q0)))
+    print(f"RK4 passive energy drift over 10 s: {d1:.3e} J at 1 ms, {d2:.3e} J at 2 ms (E0 = {E0:.3f} J)")
+    assert d1 < 1e-5 * scale, f"energy drift {d1:.3e} J over 10 s at 1 ms"
+    assert d2 / d1 > 8.0, f"drift does not shrink like a 4th-order error: {d2:.3e} -> {d1:.3e}"
+
+
+def test_semi_implicit_euler_and_rk4_match_mujoco_integrators():
+    p = mj.ideal(_params(True))
+    tau = jnp.array([1.0, -2.0, 0.5, 1.0, 0.1, -0.2, 0.05])
+    q0, qd0 = np.array([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2]), np.zeros(7)
+    for ours, theirs in (("euler", "Euler"), ("rk4", "RK4")):
+        m = mujoco.MjModel.from_xml_string(mj.to_mjcf(p, integrator=theirs))
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:], d.qfrc_applied[:] = q0, qd0, tau
+        q, qd = jnp.asarray(q0), jnp.asarray(qd0)
+        stepper = jax.jit(lambda q, qd: mj.step(p, q, qd, tau, 1e-3, method=ours))
+        for _ in range(500):
+            mujoco.mj_step(m, d)
+            q, qd = stepper(q, qd)
+        np.testing.assert_allclose(q, d.qpos, atol=1e-9, err_msg=f"{ours} positions vs MuJoCo {theirs}")
+        np.testing.assert_allclose(qd, d.qvel, atol=1e-8, err_msg=f"{ours} velocities vs MuJoCo {theirs}")
+
+
+def _skew_to_vec(S):
+    return np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]]) / 2
+
+
+def test_jacobian_matches_finite_differences():
+    p = _params(False)
+    qs, _ = _states(10, seed=6)
+    eps = 1e-6
+    for q in qs:
+        J = np.asarray(mj.jacobian(p, q))
+        T0 = np.asarray(mj.forward_kinematics(p, q))[-1]
+        for j in range(7):
+            dq = np.zeros(7)
+            dq[j] = eps
+            Tp = np.asarray(mj.forward_kinematics(p, q + dq))[-1]
+            Tm = np.asarray(mj.forward_kinematics(p, q - dq))[-1]
+            v = (Tp[:3, 3] - Tm[:3, 3]) / (2 * eps)
+            w = _skew_to_vec((Tp[:3, :3] - Tm[:3, :3]) / (2 * eps) @ T0[:3, :3].T)
+            np.testing.assert_allclose(J[:3, j], v, atol=1e-8, err_msg=f"linear column {j}")
+            np.testing.assert_allclose(J[3:, j], w, atol=1e-8, err_msg=f"angular column {j}")
+
+
+def test_ik_velocity_reproduces_cartesian_velocity():
+    p = _params(False)
+    q = jnp.radians(jnp.array([60.0, 50.0, 10.0, 70.0, 20.0, -10.0, 15.0]))
+    xdot = jnp.array([0.05, -0.02, 0.03, 0.1, -0.2, 0.05])
+    qd = mj.ik_velocity(p, q, xdot)
+    J = mj.jacobian(p, q)
+    np.testing.assert_allclose(J @ qd, xdot, atol=1e-10)
+    # Minimum norm: qd lies in the row space of J (orthogonal to J's null space).
+    null = np.linalg.svd(np.asarray(J))[2][-1]
+    assert abs(null @ np.asarray(qd)) < 1e-10
+    # And moving along it for a short time moves the wrist at the commanded linear velocity.
+    dt = 1e-6
+    dx = (mj.forward_kinematics(p, q + dt * qd)[-1, :3, 3] - mj.forward_kinematics(p, q)[-1, :3, 3]) / dt
+    np.testing.assert_allclose(dx, xdot[:3], atol=1e-5)
+
+
+def test_float32_runs_and_agrees_with_float64():
+    p64 = _params(True)
+    p32 = jax.tree.map(lambda x: x.astype(jnp.float32), p64)
+    q, qd = _states(1, seed=7)
+    tau = np.ones(7)
+    f32 = jax.jit(mj.forward_dynamics)(p32, jnp.float32(q[0]), jnp.float32(qd[0]), jnp.float32(tau))
+    f64 = mj.forward_dynamics(p64, q[0], qd[0], tau)
+    assert f32.dtype == jnp.float32
+    np.testing.assert_allclose(f32, f64, rtol=1e-3, atol=1e-3 * np.abs(f64).max())
+
+
+def test_grad_through_dynamics_matches_finite_difference():
+    p = _params(True)
+    q, qd = _states(1, seed=8)
+    q, qd = jnp.asarray(q[0]), jnp.asarray(qd[0])
+    f = lambda mass: jnp.sum(mj.forward_dynamics(p._replace(mass=mass), q, qd, jnp.ones(7)) ** 2)
+    g = jax.grad(f)(p.mass)
+    eps = 1e-6
+    for i in (1, 3, 6):
+        e = jnp.zeros(7).at[i].set(eps)
+        fd = (f(p.mass + e) - f(p.mass - e)) / (2 * eps)
+        np.testing.assert_allclose(g[i], fd, rtol=1e-6)
