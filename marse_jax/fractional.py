@@ -1,0 +1,159 @@
+"""Grünwald–Letnikov fractional differ-integrals as fixed-length convolutions (eqs 35-37).
+
+    D^mu x(t_k) ~= h^-mu sum_{r=0}^{L-1} w_r x(t_{k-r}),   w_0 = 1,  w_r = w_{r-1} (1 - (mu+1)/r)
+
+(eq 35 with the binomial coefficients of eq 36 written as a recursion). Negative mu gives the
+fractional integral. The history before t = 0 is zero, so this is the Riemann–Liouville operator
+with zero initial history (for orders above 1 initial values matter: see ``NOTES.md`` §3).
+``L`` is the memory length in samples (the short-memory principle); full memory is L = k + 1.
+
+Three forms, one set of weights:
+
+* :func:`gl_derivative` -- offline, on a sampled signal (time on the last axis), by an FFT
+  convolution (exact up to rounding; zero padded) or by an explicit Toeplitz product;
+* :func:`gl_stream_init` / :func:`gl_stream_step` -- streaming inside ``lax.scan``: one ring
+  buffer of the last L samples, several orders read from it at once (the controllers need
+  D^mu, D^-mu and D^{mu+1} of the same error);
+* :func:`gl_blocked` -- the same sums computed a block of b steps at a time: the part reaching
+  back before the block is one (b x L) Toeplitz matrix product per block, the part inside the
+  block a (b x b) one. Exact; it reads the history once per block instead of once per step.
+
+All are pure, jit/vmap/grad-able (also in mu), and follow the dtype of their inputs.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+MU_RANGE = (-2.0, 3.0)
+
+
+def gl_weights(mu, L: int, dtype=None):
+    """The L Grünwald–Letnikov weights w_r = (-1)^r binom(mu, r) of eq (35)-(36).
+
+    ``mu`` may be a scalar or an array (weights on a new last axis); smooth in ``mu``.
+    """
+    mu = jnp.asarray(mu, dtype=dtype if dtype is not None else None)
+    if not jnp.issubdtype(mu.dtype, jnp.floating):
+        mu = mu.astype(jnp.result_type(float))
+    r = jnp.arange(1, L, dtype=mu.dtype)
+    factors = 1.0 - (mu[..., None] + 1.0) / r
+    ones = jnp.ones(mu.shape + (1,), mu.dtype)
+    return jnp.cumprod(jnp.concatenate([ones, factors], axis=-1), axis=-1)
+
+
+def _toeplitz_lower(w, n):
+    """(n, n) lower-triangular Toeplitz matrix T[k, j] = w[k - j] (zero above the diagonal)."""
+    k = jnp.arange(n)
+    lag = k[:, None] - k[None, :]
+    L = w.shape[-1]
+    return jnp.where((lag >= 0) & (lag < L), w[..., jnp.clip(lag, 0, L - 1)], 0.0)
+
+
+def gl_derivative(x, mu, h, memory: int | None = None, method: str = "fft"):
+    """D^mu of ``x`` sampled every ``h`` (time on the last axis, any leading batch shape).
+
+    ``memory``: number of past samples kept (short memory); None keeps the full history.
+    ``method``: "fft" (zero-padded FFT convolution, O(N log N)) or "toeplitz" (explicit
+    O(N^2) product, the plain reading of eq 35).
+    """
+    x = jnp.asarray(x)
+    n = x.shape[-1]
+    L = n if memory is None else min(int(memory), n)
+    w = gl_weights(mu, L, dtype=x.dtype) * jnp.asarray(h, x.dtype) ** (-jnp.asarray(mu, x.dtype))
+    if method == "toeplitz":
+        return jnp.einsum("kj,...j->...k", _toeplitz_lower(w, n), x)
+    if method == "fft":
+        size = 1 << (n + L - 1).bit_length()
+        X = jnp.fft.rfft(x, size, axis=-1)
+        W = jnp.fft.rfft(w, size, axis=-1)
+        return jnp.fft.irfft(X * W, size, axis=-1)[..., :n].astype(x.dtype)
+    raise ValueError(f"gl_derivative: method={method!r}; use 'fft' or 'toeplitz'")
+
+
+# ---- streaming -------------------------------------------------------------------------------
+
+
+class GLStream(NamedTuple):
+    """Ring buffer of the last L samples of a signal of shape S."""
+
+    history: jax.Array  # S + (L,): history[..., j] holds x at the step k with k mod L == j
+    count: jax.Array  # () int32: samples pushed so far
+
+
+def gl_stream_table(mus, h, L: int, dtype=jnp.float64):
+    """Scaled, reversed and doubled weights for :func:`gl_stream_step`, shape (n_orders, 2L).
+
+    Row j holds h^-mu_j w(mu_j) reversed twice over, so that the weights aligned with a ring
+    buffer at any position are one contiguous slice.
+    """
+    mus = jnp.atleast_1d(jnp.asarray(mus, dtype))
+    w = gl_weights(mus, L, dtype=dtype) * jnp.asarray(h, dtype) ** (-mus[:, None])
+    rev = w[:, ::-1]
+    return jnp.concatenate([rev, rev], axis=-1)
+
+
+def gl_stream_init(shape, L: int, dtype=jnp.float64) -> GLStream:
+    """An empty history (zero before t = 0) for a signal of shape ``shape``."""
+    return GLStream(jnp.zeros(tuple(shape) + (L,), dtype), jnp.zeros((), jnp.int32))
+
+
+def gl_stream_peek(state: GLStream, x, table):
+    """D^mu_j at the step that ``x`` would be pushed, without changing the state: shape S + (n,)."""
+    L = state.history.shape[-1]
+    m = state.count % L
+    hist = jax.lax.dynamic_update_index_in_dim(state.history, x.astype(state.history.dtype), m, axis=-1)
+    coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=1)  # (n, L)
+    return jnp.einsum("...l,nl->...n", hist, coeff), hist
+
+
+def gl_stream_step(state: GLStream, x, table):
+    """Push sample ``x`` (shape S); return the new state and D^mu_j x at this step, S + (n,)."""
+    out, hist = gl_stream_peek(state, x, table)
+    return GLStream(hist, state.count + 1), out
+
+
+# ---- blocked exact scheme --------------------------------------------------------------------
+
+
+def gl_blocked(x, mu, h, memory: int, block: int):
+    """D^mu of ``x`` (time on the last axis) with memory L, computed ``block`` steps at a time.
+
+    For the outputs k in [k0, k0 + b) the sum splits at k0: samples inside the block (a b x b
+    lower-triangular Toeplitz product) and samples before it, at lags 1..L-1 from k0 - 1 back
+    (one b x (L-1) Toeplitz product of the L-1 samples before k0). Equal to the direct sum; the
+    history is read once per block. The signal length must be a multiple of ``block``.
+    """
+    x = jnp.asarray(x)
+    n, L, b = x.shape[-1], int(memory), int(block)
+    if n % b:
+        raise ValueError(f"gl_blocked: signal length {n} is not a multiple of block={b}")
+    w = gl_weights(mu, L + b, dtype=x.dtype) * jnp.asarray(h, x.dtype) ** (-jnp.asarray(mu, x.dtype))
+    w = jnp.where(jnp.arange(L + b) < L, w, 0.0)  # the memory cut-off: lags >= L do not count
+    near = _toeplitz_lower(w[:b], b)  # (b, b): lag i - j
+    # far[i, j]: weight of the sample (L - 1 - j) + 1 steps before k0 for output k0 + i,
+    # i.e. lag i + (L - 1 - j) + 1.
+    i = jnp.arange(b)[:, None]
+    j = jnp.arange(L - 1)[None, :]
+    far = w[i + (L - 1 - j)]
+    lead = x.shape[:-1]
+    xb = jnp.moveaxis(x.reshape(lead + (n // b, b)), -2, 0)  # (blocks,) + lead + (b,)
+    past0 = jnp.zeros(lead + (L - 1,), x.dtype)
+
+    def body(past, blk):
+        y = jnp.einsum("ij,...j->...i", near, blk) + jnp.einsum("ij,...j->...i", far, past)
+        past = jnp.concatenate([past, blk], axis=-1)[..., b:]
+        return past, y
+
+    _, ys = jax.lax.scan(body, past0, xb)
+    return jnp.moveaxis(ys, 0, -2).reshape(lead + (n,))
+
+
+def check_order(name: str, mu) -> None:
+    """Raise ValueError if a concrete order ``mu`` lies outside the supported range [-2, 3]."""
+    lo, hi = MU_RANGE
+    m = jnp.asarray(mu)
+    if not bool(jnp.all(jnp.isfinite(m))) or bool(jnp.any((m < lo) | (m > hi))):
+        raise ValueError(f"{name} = {m} is outside the supported fractional order range [{lo}, {hi}]")

@@ -1,0 +1,141 @@
+"""Grünwald–Letnikov operators against closed forms, finite differences and each other."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from marse_jax import fractional as fr
+
+
+def closed_form(mu, p, t):
+    """D^mu t^p = Gamma(p+1) / Gamma(p+1-mu) t^(p-mu) (Riemann-Liouville, zero history)."""
+    return math.gamma(p + 1) / math.gamma(p + 1 - mu) * t ** (p - mu)
+
+
+def gl_at_one(mu, p, h):
+    n = round(1.0 / h) + 1
+    t = jnp.arange(n) * h
+    return float(fr.gl_derivative(t**p, mu, h)[-1])
+
+
+@pytest.mark.parametrize("mu", [-1.5, -0.5, 0.5, 1.0, 1.5, 2.5])
+@pytest.mark.parametrize("p", [1, 2, 3])
+def test_closed_form_and_first_order_convergence(mu, p):
+    hs = np.array([4e-3, 2e-3, 1e-3, 5e-4])
+    exact = closed_form(mu, p, 1.0)
+    errs = np.array([abs(gl_at_one(mu, p, h) - exact) for h in hs])
+    assert errs[-1] < 0.01 * max(1.0, abs(exact)), f"error {errs[-1]:.2e} vs exact {exact:.4f}"
+    if mu == 1.0 and p == 1:  # backward difference of a line is exact: nothing to fit
+        assert errs.max() < 1e-9
+        return
+    order = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+    assert 0.85 < order < 1.2, f"empirical order {order:.3f} for mu={mu}, p={p} (errors {errs})"
+
+
+def test_integer_orders_are_finite_differences_and_sums():
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=200))
+    h = 0.01
+    xp = np.concatenate([[0.0, 0.0], np.asarray(x)])  # zero history before t = 0
+    np.testing.assert_allclose(fr.gl_derivative(x, 0.0, h), x, atol=1e-12)
+    np.testing.assert_allclose(fr.gl_derivative(x, 1.0, h), (xp[2:] - xp[1:-1]) / h, atol=1e-9)
+    np.testing.assert_allclose(fr.gl_derivative(x, 2.0, h), (xp[2:] - 2 * xp[1:-1] + xp[:-2]) / h**2, atol=1e-7)
+    np.testing.assert_allclose(fr.gl_derivative(x, -1.0, h), h * np.cumsum(np.asarray(x)), atol=1e-12)
+
+
+def test_weights_match_binomial_definition():
+    # w_r = (-1)^r Gamma(mu+1) / (Gamma(r+1) Gamma(mu-r+1)), eq (36), for non-integer mu.
+    mu = 1.3
+    w = np.asarray(fr.gl_weights(mu, 12))
+    ref = [(-1) ** r * math.gamma(mu + 1) / (math.gamma(r + 1) * math.gamma(mu - r + 1)) for r in range(12)]
+    np.testing.assert_allclose(w, ref, rtol=1e-12)
+
+
+def test_fft_equals_toeplitz_and_short_memory():
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(3, 300)))
+    for mu in (-0.7, 0.5, 2.2):
+        for memory in (None, 50):
+            a = fr.gl_derivative(x, mu, 1e-2, memory=memory, method="fft")
+            b = fr.gl_derivative(x, mu, 1e-2, memory=memory, method="toeplitz")
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * float(jnp.abs(b).max()))
+
+
+def test_streaming_equals_offline():
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(400, 7)))  # time first, 7 joints
+    mus, h, L = jnp.array([1.5, -1.5, 2.5]), 1e-3, 128
+    table = fr.gl_stream_table(mus, h, L)
+
+    def body(s, xk):
+        return fr.gl_stream_step(s, xk, table)
+
+    _, out = jax.lax.scan(body, fr.gl_stream_init((7,), L), x)  # (400, 7, 3)
+    for j, mu in enumerate(mus):
+        ref = fr.gl_derivative(x.T, mu, h, memory=L, method="toeplitz").T
+        np.testing.assert_allclose(out[..., j], ref, rtol=1e-10, atol=1e-12 * float(jnp.abs(ref).max()))
+
+
+@pytest.mark.parametrize("block", [8, 50, 200])
+def test_blocked_equals_direct(block):
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(2, 800)))
+    for mu in (1.5, -1.5):
+        ref = fr.gl_derivative(x, mu, 1e-3, memory=100, method="toeplitz")
+        got = fr.gl_blocked(x, mu, 1e-3, memory=100, block=block)
+        np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12 * float(jnp.abs(ref).max()))
+
+
+def test_derivative_in_mu_matches_central_differences():
+    t = jnp.linspace(0, 1, 201)
+    x = jnp.sin(3 * t) + t**2
+    f = lambda mu: jnp.sum(fr.gl_derivative(x, mu, 5e-3, memory=150) ** 2) * 1e-6
+    for mu in (-1.2, 0.4, 1.5, 2.3):
+        g = jax.grad(f)(mu)
+        eps = 1e-5
+        fd = (f(mu + eps) - f(mu - eps)) / (2 * eps)
+        np.testing.assert_allclose(g, fd, rtol=1e-6)
+    # and through the streaming table
+    fs = lambda mu: jnp.sum(fr.gl_stream_table(jnp.array([mu]), 1e-3, 64) ** 2)
+    g = jax.grad(fs)(1.3)
+    fd = (fs(1.3 + 1e-6) - fs(1.3 - 1e-6)) / 2e-6
+    np.testing.assert_allclose(g, fd, rtol=1e-6)
+
+
+def test_float32_streaming_close_to_float64():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(300, 7))
+    out = {}
+    for dt in (jnp.float32, jnp.float64):
+        table = fr.gl_stream_table(jnp.array([0.5, -0.5]), 1e-2, 100, dtype=dt)
+        body = lambda s, xk: fr.gl_stream_step(s, xk, table)
+        out[dt] = jax.lax.scan(body, fr.gl_stream_init((7,), 100, dt), jnp.asarray(x, dt))[1]
+    assert out[jnp.float32].dtype == jnp.float32
+    scale = float(jnp.abs(out[jnp.float64]).max())
+    np.testing.assert_allclose(out[jnp.float32], out[jnp.float64], atol=1e-5 * scale)
+
+
+def test_short_memory_error_decreases_with_L():
+    """Short-memory error against full memory for D^0.5 and D^-0.5 of sin on [0, 10] at h = 1 ms."""
+    h, n = 1e-3, 10_001
+    x = jnp.sin(jnp.arange(n) * h)
+    report = {}
+    for mu in (0.5, -0.5):
+        full = fr.gl_derivative(x, mu, h)
+        errs = []
+        for L in (100, 1000, 10_000):
+            short = fr.gl_derivative(x, mu, h, memory=L)
+            errs.append(float(jnp.abs(short - full).max()))
+        report[mu] = errs
+        assert errs[0] > errs[1] > errs[2], errs
+    print("short-memory max error vs full memory, L = 100, 1000, 10000:", report)
+
+
+def test_order_range_check():
+    with pytest.raises(ValueError, match="outside"):
+        fr.check_order("mu", 3.5)
+    with pytest.raises(ValueError, match="outside"):
+        fr.check_order("mu", float("nan"))
+    fr.check_order("mu", 1.5)
