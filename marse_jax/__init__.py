@@ -3,7 +3,8 @@
 Public names are re-exported here; the modules hold one topic each:
 ``params`` (the arm's parameter pytree), ``dynamics`` (kinematics, M, C, G), ``plant``
 (non-idealities and the integration step), ``mjcf`` (the MuJoCo model of the same arm),
-``fractional`` (Grunwald-Letnikov operators).
+``fractional`` (Grunwald-Letnikov operators), ``controllers`` (FPID, NFSMC, NCFPIDSMC and
+baselines), ``references``, ``rollout`` (the closed loop, two modes), ``metrics``.
 """
 from .dynamics import bias_forces as bias_forces
 from .dynamics import forward_dynamics as forward_dynamics
@@ -28,3 +29,15 @@ from .plant import disturbance as disturbance
 from .plant import joint_friction as joint_friction
 from .plant import saturate as saturate
 from .plant import step as step
+from .controllers import CONTROLLERS as CONTROLLERS
+from .controllers import ControlOptions as ControlOptions
+from .controllers import Gains as Gains
+from .controllers import get_controller as get_controller
+from .controllers import make_gains as make_gains
+from .controllers import paper_gains as paper_gains
+from .controllers import validate_gains as validate_gains
+from .dynamics import dynamics_terms as dynamics_terms
+from .metrics import compute_metrics as compute_metrics
+from .rollout import LoopConfig as LoopConfig
+from .rollout import Trajectory as Trajectory
+from .rollout import rollout as rollout

@@ -1,0 +1,373 @@
+"""Controllers of the paper (eqs 6-24, 34) and the baselines a reader compares them with.
+
+Every controller is a pair of pure functions over its own state pytree:
+
+* ``init(nominal, gains, h, options, e0, ed0) -> state``
+* ``law(state, gains, ctx, options, h) -> (AffineLaw(u_bar, K_e, K_ed), s)``: the torque as an affine
+  function of the error at the instant the law is evaluated,
+      u = u_bar + K_e e + K_ed de/dt,
+  where u_bar holds everything else (the GL history before this instant, nonlinear switching
+  terms, the model terms), and s is the sliding variable (zeros for laws without one). Writing the law this way lets the same controller run in the two loop
+  modes of :mod:`marse_jax.rollout`: sampled-data evaluates it at the measured error, the
+  continuous-time mode treats the affine part implicitly.
+* ``update(state, gains, e, h, options) -> state``: push the error sample into the histories.
+
+The GL operators read one shared error history (:mod:`marse_jax.fractional`): D^mu, D^-mu and
+D^{mu+1} are three weight rows over the same ring buffer.
+
+Paper laws (error e = theta_d - theta, eq 7):
+  s = de/dt + alpha D^mu e + lambda int e^2 sign(e) dt                                   (eq 6)
+  u_eq = M (theta_dd_d + alpha mu D^{mu+1} e + lambda e^2 sign(e)) + C theta_d + G + F    (eq 10)
+  u_s = K_s sign(s)                                                                 (eqs 22, 34)
+  NFSMC = u_eq + u_s (eq 13);  FPID = K_p e + K_i D^-mu e + K_d D^mu e (eq 23);
+  NCFPIDSMC = FPID + NFSMC (eq 24).
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import fractional as fr
+from .params import N_JOINTS
+
+# ---- gains and options ---------------------------------------------------------------------------
+
+
+class Gains(NamedTuple):
+    """Controller gains; each a scalar or a (7,) array. Controllers read the fields they use."""
+
+    kp: jax.Array  # proportional K_p (eq 23)
+    ki: jax.Array  # integral K_i (eq 23)
+    kd: jax.Array  # derivative K_d (eq 23)
+    mu: jax.Array  # fractional order mu of FPID (eq 23) and, when shared, of the surface (eq 6)
+    alpha: jax.Array  # surface gain alpha (eq 6)
+    lam: jax.Array  # surface gain lambda (eq 6)
+    ks: jax.Array  # reaching gain K_s (eqs 22, 34)
+    mu_s: jax.Array  # surface order when ControlOptions.share_mu is False (ambiguity (b))
+
+
+GAIN_FIELDS = Gains._fields
+
+
+def paper_gains(dtype=jnp.float64) -> Gains:
+    """The paper's simulation gains (section 'Simulation results')."""
+    v = dict(kp=150.0, ki=30.0, kd=80.0, mu=1.5, alpha=30.0, lam=15.0, ks=25.0, mu_s=1.5)
+    return Gains(**{k: jnp.full((N_JOINTS,), x, dtype) for k, x in v.items()})
+
+
+def make_gains(dtype=jnp.float64, **values) -> Gains:
+    """Gains from keyword values (scalars or 7-vectors); ``mu_s`` defaults to ``mu``."""
+    values.setdefault("mu_s", values.get("mu", 1.5))
+    missing = [k for k in GAIN_FIELDS if k not in values]
+    if missing:
+        raise ValueError(f"make_gains: missing gain(s) {missing}; give every one of {list(GAIN_FIELDS)}")
+    out = {}
+    for k in GAIN_FIELDS:
+        a = jnp.asarray(values[k], dtype)
+        if a.shape not in ((), (N_JOINTS,)):
+            raise ValueError(f"gain {k!r} has shape {a.shape}; give a scalar or {N_JOINTS} values")
+        out[k] = jnp.broadcast_to(a, (N_JOINTS,))
+    return Gains(**out)
+
+
+class ControlOptions(NamedTuple):
+    """Static choices; every ambiguity of the paper (NOTES §2) with the paper's reading as default."""
+
+    eq8: str = "paper"  # (a) "paper": alpha*mu*D^{mu+1} e in eq 8/10; "derivative": alpha*D^{mu+1} e
+    share_mu: bool = True  # (b) the surface uses FPID's mu (True) or Gains.mu_s (False)
+    sign: str = "exact"  # "exact" sign(s), or a boundary layer "tanh" (tanh(s/phi)) / "sat"
+    phi: float = 0.05  # boundary-layer width for sign != "exact"
+    fractional: str = "gl"  # "gl" (Riemann-Liouville, zero history) or "caputo" (eq 35 on e - Taylor)
+    memory_s: float = 1.0  # GL short memory, seconds (L = memory_s / h samples)
+    model_friction: bool = True  # (d) u_eq includes the nominal friction F (eq 10's X F term)
+
+    def validate(self) -> "ControlOptions":
+        if self.eq8 not in ("paper", "derivative"):
+            raise ValueError(f"ControlOptions.eq8 = {self.eq8!r}; use 'paper' or 'derivative'")
+        if self.sign not in ("exact", "tanh", "sat"):
+            raise ValueError(f"ControlOptions.sign = {self.sign!r}; use 'exact', 'tanh' or 'sat'")
+        if self.sign != "exact" and not self.phi > 0:
+            raise ValueError(f"ControlOptions.phi = {self.phi}; a boundary layer needs phi > 0")
+        if self.fractional not in ("gl", "caputo"):
+            raise ValueError(f"ControlOptions.fractional = {self.fractional!r}; use 'gl' or 'caputo'")
+        if not self.memory_s > 0:
+            raise ValueError(f"ControlOptions.memory_s = {self.memory_s}; give a memory > 0 s")
+        return self
+
+
+def switch(s, options: ControlOptions):
+    """sign(s), or its boundary-layer replacement."""
+    if options.sign == "exact":
+        return jnp.sign(s)
+    if options.sign == "tanh":
+        return jnp.tanh(s / options.phi)
+    return jnp.clip(s / options.phi, -1.0, 1.0)
+
+
+# ---- what a law sees ------------------------------------------------------------------------------
+
+
+class LawContext(NamedTuple):
+    """Inputs of a law at the instant it is evaluated (all from the controller's nominal model)."""
+
+    r: jax.Array  # (7,) theta_d
+    rd: jax.Array  # (7,) d theta_d / dt
+    rdd: jax.Array  # (7,) d^2 theta_d / dt^2
+    e: jax.Array  # (7,) the error used for nonlinear terms (current sample)
+    ed: jax.Array  # (7,) its derivative
+    M: jax.Array  # (7, 7) nominal M(theta)
+    b: jax.Array  # (7,) nominal C(theta, theta_d) theta_d + G(theta)
+    F: jax.Array  # (7,) nominal friction F(theta_d)
+
+
+class AffineLaw(NamedTuple):
+    """u = u_bar + K_e e + K_ed de/dt."""
+
+    u_bar: jax.Array  # (7,)
+    K_e: jax.Array  # (7, 7)
+    K_ed: jax.Array  # (7, 7)
+
+    def at(self, e, ed):
+        return self.u_bar + self.K_e @ e + self.K_ed @ ed
+
+
+class Controller(NamedTuple):
+    name: str
+    init: Callable
+    law: Callable
+    update: Callable
+
+
+# ---- the fractional state shared by the paper's controllers -----------------------------------------
+
+
+class FractionalState(NamedTuple):
+    gl: fr.GLStream  # history of e, (7, L)
+    table: jax.Array  # (7, 3, 2L): per joint, rows D^mu (FPID), D^-mu (FPID), D^{mu_s + 1}
+    head: jax.Array  # (7, 3): h^-nu_j w_0 -- the weight of the newest sample in each operator
+    surf_table: jax.Array  # (7, 1, 2L): D^{mu_s} for the surface
+    surf_head: jax.Array  # (7, 1)
+    integral: jax.Array  # (7,) int_0^t e^2 sign(e) dt (eq 6)
+    taylor: jax.Array  # (7, 2) e(0), de/dt(0) for the Caputo form (zeros when unused)
+    cum: jax.Array  # (7, 4, L, 2) cumulative sums of w and r w per operator (Caputo correction)
+
+
+def _surface_mu(gains: Gains, options: ControlOptions):
+    return gains.mu if options.share_mu else gains.mu_s
+
+
+def memory_samples(h, options: ControlOptions) -> int:
+    return max(2, int(round(options.memory_s / h)))
+
+
+def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> FractionalState:
+    dt = e0.dtype
+    L = memory_samples(h, options)
+    mu = gains.mu
+    mus = _surface_mu(gains, options)
+    orders = jnp.stack([mu, -mu, mus + 1.0, mus], axis=-1)  # (7, 4)
+    tables = jax.vmap(lambda o: fr.gl_stream_table(o, h, L, dtype=dt))(orders)  # (7, 4, 2L)
+    heads = jnp.asarray(h, dt) ** (-orders)
+    w = jax.vmap(lambda o: fr.gl_weights(o, L, dtype=dt))(orders) * heads[..., None]  # (7, 4, L)
+    r = jnp.arange(L, dtype=dt)
+    cum = jnp.stack([jnp.cumsum(w, -1), jnp.cumsum(r * w, -1)], -1)
+    return FractionalState(
+        gl=fr.gl_stream_init((N_JOINTS,), L, dt),
+        table=tables[:, :3],
+        head=heads[:, :3],
+        surf_table=tables[:, 3:],
+        surf_head=heads[:, 3:],
+        integral=jnp.zeros(N_JOINTS, dt),
+        taylor=jnp.stack([e0, ed0], -1),
+        cum=cum,
+    )
+
+
+def _history_parts(st: FractionalState, h, options: ControlOptions):
+    """GL sums of the history before the newest sample: (7, 3) for [D^mu, D^-mu, D^{mu_s+1}]
+    and (7,) for D^{mu_s}; the newest sample enters as head * e."""
+    hist_main = jax.vmap(lambda hist, tab: _peek_zero(hist, st.gl.count, tab))(st.gl.history, st.table)
+    hist_surf = jax.vmap(lambda hist, tab: _peek_zero(hist, st.gl.count, tab))(st.gl.history, st.surf_table)
+    if options.fractional == "caputo":
+        # Caputo form: GL applied to e - p, p(t) = e(0) + de/dt(0) t (first-order Taylor part; for
+        # D^{mu+1} the e_dd(0) t^2/2 term is not removed, e_dd(0) being unknown). The GL sum of p
+        # over lags 0..m is (e0 + e1 t_k) sum_r hw_r - e1 h sum_r r hw_r, from cumulative tables;
+        # derivative orders only (an integral has no Caputo form).
+        k = st.gl.count
+        L = st.gl.history.shape[-1]
+        m = jnp.minimum(k, L - 1)
+        tk = k.astype(hist_main.dtype) * h
+        S0 = st.cum[:, :, m, 0]  # (7, 4)
+        S1 = st.cum[:, :, m, 1]
+        corr = (st.taylor[:, :1] + st.taylor[:, 1:] * tk) * S0 - st.taylor[:, 1:] * h * S1
+        hist_main = hist_main - corr[:, :3] * jnp.array([1.0, 0.0, 1.0], hist_main.dtype)
+        hist_surf = hist_surf - corr[:, 3:]
+    return hist_main, hist_surf[:, 0]
+
+
+def _peek_zero(hist, count, table):
+    return fr.gl_stream_peek(fr.GLStream(hist, count), jnp.zeros((), hist.dtype), table)[0]
+
+
+def fractional_update(st: FractionalState, e, h) -> FractionalState:
+    gl = fr.GLStream(
+        jax.vmap(lambda hist, x: jax.lax.dynamic_update_index_in_dim(hist, x, st.gl.count % hist.shape[-1], -1))(
+            st.gl.history, e
+        ),
+        st.gl.count + 1,
+    )
+    return st._replace(gl=gl, integral=st.integral + h * e**2 * jnp.sign(e))
+
+
+# ---- the laws -----------------------------------------------------------------------------------------
+
+
+def _fpid_affine(st, gains, hist):
+    """FPID, eq (23): K_p e + K_i D^-mu e + K_d D^mu e, as u_bar + diag(K) e."""
+    u_bar = gains.ki * hist[:, 1] + gains.kd * hist[:, 0]
+    k = gains.kp + gains.ki * st.head[:, 1] + gains.kd * st.head[:, 0]
+    return u_bar, jnp.diag(k)
+
+
+def _surface(st, gains, ctx, options, hist_surf):
+    """s of eq (6) at the context's error: de/dt + alpha D^mu e + lambda int e^2 sign(e)."""
+    d_mu = hist_surf + st.surf_head[:, 0] * ctx.e
+    return ctx.ed + gains.alpha * d_mu + gains.lam * st.integral
+
+
+def _nfsmc_affine(st, gains, ctx, options, hist):
+    """NFSMC, eqs (10) + (22): M(r_dd + c alpha D^{mu+1} e + lambda e^2 sign e) + b + F + K_s sign(s).
+
+    c = mu ("paper", eq 8 as printed) or 1 ("derivative"). The D^{mu+1} e term is affine in e
+    (its newest-sample weight goes into K_e); the rest is evaluated at the context's error.
+    """
+    mus = _surface_mu(gains, options)
+    c = gains.alpha * (mus if options.eq8 == "paper" else 1.0)
+    inner = ctx.rdd + c * hist[:, 2] + gains.lam * ctx.e**2 * jnp.sign(ctx.e)
+    u_eq_bar = ctx.M @ inner + ctx.b + (ctx.F if options.model_friction else 0.0)
+    K_e = ctx.M * (c * st.head[:, 2])[None, :]
+    return u_eq_bar, K_e
+
+
+def _fractional_controller(name, use_fpid, use_nfsmc):
+    def init(nominal, gains, h, options, e0, ed0):
+        return fractional_init(gains, h, options, e0, ed0)
+
+    def law(st, gains, ctx, options, h):
+        hist, hist_surf = _history_parts(st, h, options)
+        dt = ctx.e.dtype
+        u_bar = jnp.zeros(N_JOINTS, dt)
+        K_e = jnp.zeros((N_JOINTS, N_JOINTS), dt)
+        if use_fpid:
+            ub, ke = _fpid_affine(st, gains, hist)
+            u_bar, K_e = u_bar + ub, K_e + ke
+        s = _surface(st, gains, ctx, options, hist_surf)
+        if use_nfsmc:
+            ub, ke = _nfsmc_affine(st, gains, ctx, options, hist)
+            u_bar = u_bar + ub + gains.ks * switch(s, options)
+            K_e = K_e + ke
+        return AffineLaw(u_bar, K_e, jnp.zeros_like(K_e)), s
+
+    def update(st, gains, e, h, options):
+        return fractional_update(st, e, h)
+
+    return Controller(name, init, law, update)
+
+
+FPID = _fractional_controller("FPID", True, False)
+NFSMC = _fractional_controller("NFSMC", False, True)
+NCFPIDSMC = _fractional_controller("NCFPIDSMC", True, True)
+
+
+# ---- baselines ------------------------------------------------------------------------------------------
+
+
+class IntegralState(NamedTuple):
+    integral: jax.Array  # (7,) int e dt
+
+
+def _pid():
+    """Integer-order PID: K_p e + K_i int e dt + K_d de/dt (the FPID of eq 23 at mu = 1)."""
+
+    def init(nominal, gains, h, options, e0, ed0):
+        return IntegralState(jnp.zeros(N_JOINTS, e0.dtype))
+
+    def law(st, gains, ctx, options, h):
+        u_bar = gains.ki * st.integral
+        K_e = jnp.diag(gains.kp + gains.ki * h)  # the rectangle rule includes the newest sample
+        return AffineLaw(u_bar, K_e, jnp.diag(gains.kd)), jnp.zeros_like(ctx.e)
+
+    def update(st, gains, e, h, options):
+        return IntegralState(st.integral + h * e)
+
+    return Controller("PID", init, law, update)
+
+
+def _computed_torque():
+    """Computed-torque PD: M (r_dd + K_d de/dt + K_p e) + C theta_d + G (+ F)."""
+
+    def init(nominal, gains, h, options, e0, ed0):
+        return IntegralState(jnp.zeros(N_JOINTS, e0.dtype))
+
+    def law(st, gains, ctx, options, h):
+        u_bar = ctx.M @ ctx.rdd + ctx.b + (ctx.F if options.model_friction else 0.0)
+        return AffineLaw(u_bar, ctx.M * gains.kp[None, :], ctx.M * gains.kd[None, :]), jnp.zeros_like(ctx.e)
+
+    def update(st, gains, e, h, options):
+        return st
+
+    return Controller("CTPD", init, law, update)
+
+
+def _classical_smc():
+    """Classical SMC: s = de/dt + lambda e, u = M (r_dd + lambda de/dt) + C theta_d + G (+ F) + K_s sign(s)."""
+
+    def init(nominal, gains, h, options, e0, ed0):
+        return IntegralState(jnp.zeros(N_JOINTS, e0.dtype))
+
+    def law(st, gains, ctx, options, h):
+        s = ctx.ed + gains.lam * ctx.e
+        u_bar = ctx.M @ ctx.rdd + ctx.b + (ctx.F if options.model_friction else 0.0) + gains.ks * switch(s, options)
+        return AffineLaw(u_bar, jnp.zeros_like(ctx.M), ctx.M * gains.lam[None, :]), s
+
+    def update(st, gains, e, h, options):
+        return st
+
+    return Controller("SMC", init, law, update)
+
+
+PID = _pid()
+CTPD = _computed_torque()
+SMC = _classical_smc()
+
+CONTROLLERS = {c.name: c for c in (NCFPIDSMC, NFSMC, FPID, PID, CTPD, SMC)}
+
+
+def get_controller(name: str) -> Controller:
+    try:
+        return CONTROLLERS[name.upper()]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; choose one of {list(CONTROLLERS)}") from None
+
+
+def validate_gains(gains: Gains, controller: Controller | None = None) -> Gains:
+    """Concrete checks: finite, non-negative gains; fractional orders inside their valid range."""
+    for k in GAIN_FIELDS:
+        v = jnp.asarray(getattr(gains, k))
+        if v.shape != (N_JOINTS,):
+            raise ValueError(f"gain {k!r} has shape {v.shape}; expected ({N_JOINTS},)")
+        if not bool(jnp.all(jnp.isfinite(v))):
+            raise ValueError(f"gain {k!r} = {v} contains NaN or inf; give finite values")
+        if k not in ("mu", "mu_s") and bool(jnp.any(v < 0)):
+            raise ValueError(f"gain {k!r} = {v} has a negative entry; gains must be >= 0")
+    for k in ("mu", "mu_s"):
+        v = jnp.asarray(getattr(gains, k))
+        if bool(jnp.any((v <= 0) | (v >= 2))):
+            raise ValueError(
+                f"gain {k!r} = {v} is outside (0, 2): D^{{mu+1}} must stay an order in (1, 3) and "
+                "D^-mu an integral; choose 0 < mu < 2"
+            )
+    return gains
+

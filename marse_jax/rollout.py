@@ -1,0 +1,207 @@
+"""The closed loop: plant + controller + reference, rolled out with one ``lax.scan``.
+
+Two ways to close the loop (NOTES §4: a literal explicit discretisation of the paper's law at
+its gains diverges within a few steps, because the newest GL weight puts ~h^-mu on the newest
+error):
+
+* ``mode="continuous"`` -- the paper's idealised continuous-time analysis. The part of the law
+  that is affine in the new error (every GL term's newest weight, the P and D terms) is treated
+  implicitly, together with the plant's acceleration, in one linearly-implicit Euler step:
+      (M/h + h K_e + K_ed) v_{k+1} = M v_k / h + u_bar + K_e (r_{k+1} - q_k) + K_ed rd_{k+1}
+                                     - C v_k - G - F(v_k) - E_k,       q_{k+1} = q_k + h v_{k+1}
+  with M, C, G of the plant at (q_k, v_k) and the nonlinear parts of the law (sign(s),
+  e^2 sign(e), the model terms) at step k. One 7x7 solve per step, as for forward dynamics.
+  It converges as h shrinks. No saturation or backlash (not smooth; use the sampled mode).
+* ``mode="sampled"`` -- what a real exoskeleton runs: the controller samples the measured state
+  (the encoder behind the backlash play operator) at ``control_rate``, its torque is saturated and
+  held, and the plant is integrated with RK4 at ``control_rate * substeps``.
+
+A step whose state is not finite, or whose |q| or |qd| exceeds the divergence bounds, marks the
+rollout as diverged (time and joint recorded); the state is then frozen, so outputs stay finite.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import dynamics, plant
+from .controllers import ControlOptions, Controller, Gains, LawContext
+from .params import N_JOINTS, ArmParams
+
+MODES = ("continuous", "sampled")
+
+
+class Trajectory(NamedTuple):
+    """One closed-loop run; time on the first axis of every (n, 7) array."""
+
+    t: jax.Array  # (n,) s
+    q: jax.Array  # (n, 7) joint angles (the link side), rad
+    qd: jax.Array  # (n, 7) joint velocities, rad/s
+    q_des: jax.Array  # (n, 7) reference theta_d
+    e: jax.Array  # (n, 7) tracking error theta_d - theta (of the link side)
+    u: jax.Array  # (n, 7) torque applied to the plant (after saturation), N m
+    s: jax.Array  # (n, 7) sliding variable (zeros for laws without one)
+    diverged: jax.Array  # () bool
+    diverged_time: jax.Array  # () s, inf if it did not diverge
+    diverged_joint: jax.Array  # () int, joint index from 0 (-1 if it did not diverge)
+
+
+class LoopConfig(NamedTuple):
+    """Static settings of a rollout (hashable: every field a Python value)."""
+
+    mode: str = "continuous"
+    h: float = 1e-3  # continuous: the step; sampled: the controller period 1/control_rate
+    substeps: int = 10  # sampled: plant RK4 steps per controller period
+    disturbance_sigma: float = 0.0  # E(t) = sigma * randn (eq 38 has 0.5)
+    disturbance_shared: bool = True  # eq 38's randn(1,1): one draw for all joints (False: per joint)
+    q_bound: float = 100.0  # divergence: |q| beyond this (rad) ...
+    qd_bound: float = 1e4  # ... or |qd| beyond this (rad/s)
+    friction_smooth: float = 0.0  # > 0: tanh(qd/width) for the plant's Coulomb sign
+
+    def validate(self) -> "LoopConfig":
+        if self.mode not in MODES:
+            raise ValueError(f"mode = {self.mode!r}; use one of {MODES}")
+        if not self.h > 0:
+            raise ValueError(f"h = {self.h}; the step must be > 0 s")
+        if int(self.substeps) < 1:
+            raise ValueError(f"substeps = {self.substeps}; need >= 1")
+        if self.disturbance_sigma < 0:
+            raise ValueError(f"disturbance_sigma = {self.disturbance_sigma}; must be >= 0")
+        return self
+
+
+def _check_continuous_plant(plant_params: ArmParams):
+    import numpy as np
+
+    try:
+        lim = np.asarray(plant_params.torque_limit)
+        bl = np.asarray(plant_params.backlash)
+    except jax.errors.TracerArrayConversionError:
+        return
+    if np.isfinite(lim).any() or (bl > 0).any():
+        raise ValueError(
+            "mode='continuous' has no saturation or backlash (they are not smooth, the implicit step "
+            "would ignore them); use mode='sampled', or give the plant torque_limit=inf and backlash=0 "
+            "(marse_jax.params.ideal does both)"
+        )
+
+
+def _disturbance(key, k, cfg: LoopConfig, dtype):
+    if cfg.disturbance_sigma == 0 or key is None:
+        return jnp.zeros(N_JOINTS, dtype)
+    kk = jax.random.fold_in(key, k)
+    if cfg.disturbance_shared:
+        return jnp.full(N_JOINTS, cfg.disturbance_sigma * jax.random.normal(kk, (), dtype))
+    return cfg.disturbance_sigma * jax.random.normal(kk, (N_JOINTS,), dtype)
+
+
+def _bad(q, qd, cfg: LoopConfig):
+    """(bad?, joint): non-finite or out-of-bounds state."""
+    badness = jnp.where(jnp.isfinite(q) & jnp.isfinite(qd), jnp.maximum(jnp.abs(q) / cfg.q_bound, jnp.abs(qd) / cfg.qd_bound), jnp.inf)
+    return jnp.any(badness > 1.0), jnp.argmax(badness)
+
+
+def _context(nominal: ArmParams, q, qd, r, rd, rdd):
+    M, b = dynamics.dynamics_terms(nominal, q, qd)
+    F = plant.joint_friction(nominal, qd)
+    return LawContext(r=r, rd=rd, rdd=rdd, e=r - q, ed=rd - qd, M=M, b=b, F=F)
+
+
+def rollout(
+    plant_params: ArmParams,
+    nominal: ArmParams,
+    controller: Controller,
+    gains: Gains,
+    reference,
+    duration: float,
+    key=None,
+    *,
+    cfg: LoopConfig = LoopConfig(),
+    options: ControlOptions = ControlOptions(),
+    q0=None,
+    qd0=None,
+) -> Trajectory:
+    """Roll the closed loop out for ``duration`` s. Pure and jit-able with ``controller``,
+    ``reference``, ``duration``, ``cfg`` and ``options`` static; differentiable in the rest."""
+    cfg.validate()
+    options.validate()
+    dt = plant_params.mass.dtype
+    h = cfg.h
+    n = int(round(duration / h))
+    if n < 1:
+        raise ValueError(f"duration = {duration} s is shorter than one step of {h} s")
+    q = jnp.zeros(N_JOINTS, dt) if q0 is None else jnp.asarray(q0, dt)
+    v = jnp.zeros(N_JOINTS, dt) if qd0 is None else jnp.asarray(qd0, dt)
+    r0, rd0, _ = reference(jnp.asarray(0.0, dt))
+    e0, ed0 = r0 - q, rd0 - v
+    st = controller.init(nominal, gains, h, options, e0, ed0)
+    if cfg.mode == "continuous":
+        _check_continuous_plant(plant_params)
+        st = controller.update(st, gains, e0, h, options)  # e_0 enters the history
+        step = _continuous_step
+    else:
+        step = _sampled_step
+    carry0 = (q, v, q, st, jnp.array(False), jnp.array(jnp.inf, dt), jnp.array(-1))
+
+    def body(carry, k):
+        q, v, y, st, div, t_div, j_div = carry
+        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st)
+        bad, joint = _bad(q1, v1, cfg)
+        new_div = bad & ~div
+        t_now = out[0]
+        t_div = jnp.where(new_div, t_now, t_div)
+        j_div = jnp.where(new_div, joint, j_div)
+        div = div | bad
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(div, b, a), new, old)
+        q1, v1, y1, st1 = keep((q1, v1, y1, st1), (q, v, y, st))
+        # Once diverged, report the frozen last finite state (no torque, no surface).
+        r = out[3]
+        frozen = (t_now, q, v, r, r - q, jnp.zeros_like(q), jnp.zeros_like(q))
+        out = keep(out, frozen)
+        return (q1, v1, y1, st1, div, t_div, j_div), out
+
+    (_, _, _, _, div, t_div, j_div), (t, qs, vs, rs, es, us, ss) = jax.lax.scan(body, carry0, jnp.arange(n))
+    return Trajectory(t, qs, vs, rs, es, us, ss, div, t_div, j_div)
+
+
+def _continuous_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st):
+    h = cfg.h
+    dt = q.dtype
+    t1 = (k + 1).astype(dt) * h
+    r1, rd1, rdd1 = reference(t1)
+    r0, rd0, rdd0 = reference(k.astype(dt) * h)
+    ctx = _context(nominal, q, v, r1, rd1, rdd1)._replace(e=r0 - q, ed=rd0 - v)
+    law, s = controller.law(st, gains, ctx, options, h)
+    Mp, bp = dynamics.dynamics_terms(plant_params, q, v)
+    Fp = plant.joint_friction(plant_params, v, cfg.friction_smooth)
+    E = _disturbance(key, k, cfg, dt)
+    A = Mp / h + h * law.K_e + law.K_ed
+    rhs = Mp @ v / h + law.u_bar + law.K_e @ (r1 - q) + law.K_ed @ rd1 - bp - Fp - E
+    v1 = jnp.linalg.solve(A, rhs)
+    q1 = q + h * v1
+    e1, ed1 = r1 - q1, rd1 - v1
+    u = law.at(e1, ed1)
+    st1 = controller.update(st, gains, e1, h, options)
+    return (q1, v1, q1, st1), (t1, q1, v1, r1, e1, u, s)
+
+
+def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st):
+    T = cfg.h
+    dt = q.dtype
+    tk = k.astype(dt) * T
+    r, rd, rdd = reference(tk)
+    y = plant.backlash(y, q, plant_params.backlash)  # the encoder reading
+    ctx = _context(nominal, y, v, r, rd, rdd)
+    law, s = controller.law(st, gains, ctx, options, T)
+    u = plant.saturate(law.at(ctx.e, ctx.ed), plant_params.torque_limit)
+    st1 = controller.update(st, gains, ctx.e, T, options)
+    E = _disturbance(key, k, cfg, dt)
+    hp = T / cfg.substeps
+
+    def sub(c, _):
+        return plant.step(plant_params, *c, u, hp, method="rk4", external=E, friction_smooth=cfg.friction_smooth), None
+
+    (q1, v1), _ = jax.lax.scan(sub, (q, v), None, length=cfg.substeps)
+    return (q1, v1, y, st1), (tk, q, v, r, r - q, u, s)

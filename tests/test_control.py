@@ -1,0 +1,209 @@
+"""Controllers against hand computation, and the closed loop against physics and its own limits."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from scipy.special import binom
+
+import marse_jax as mj
+from marse_jax import controllers as C
+from marse_jax import references as RF
+from marse_jax import rollout as R
+from marse_jax.metrics import compute_metrics
+
+
+def _hand_gl(hist_newest_first, nu, h):
+    r = np.arange(len(hist_newest_first))
+    w = (-1.0) ** r * binom(nu, r)
+    return h ** (-nu) * np.sum(w * hist_newest_first)
+
+
+@pytest.mark.parametrize("name", ["FPID", "NFSMC", "NCFPIDSMC"])
+@pytest.mark.parametrize("eq8", ["paper", "derivative"])
+def test_fractional_laws_match_hand_computation(name, eq8):
+    rng = np.random.default_rng(0)
+    p = mj.add_human_arm(mj.etsmarse_params(), 70.0)
+    h, k = 1e-3, 37
+    opts = C.ControlOptions(eq8=eq8, memory_s=0.05)  # L = 50 > k + 1: full history
+    gains = C.make_gains(kp=rng.uniform(1, 100, 7), ki=rng.uniform(1, 50, 7), kd=rng.uniform(1, 50, 7),
+                         mu=1.3, alpha=rng.uniform(1, 30, 7), lam=rng.uniform(1, 15, 7), ks=rng.uniform(1, 25, 7))
+    past = rng.normal(0, 0.1, (k, 7))  # e_0 .. e_{k-1}
+    ctrl = C.get_controller(name)
+    st = ctrl.init(p, gains, h, opts, jnp.zeros(7), jnp.zeros(7))
+    for e in past:
+        st = ctrl.update(st, gains, jnp.asarray(e), h, opts)
+    q, qd = rng.uniform(0.2, 1.0, 7), rng.normal(0, 0.5, 7)
+    r, rd, rdd = rng.normal(0, 0.5, 7), rng.normal(0, 0.5, 7), rng.normal(0, 0.5, 7)
+    e_k, ed_k = r - q, rd - qd
+    # Model terms from MuJoCo, not from our dynamics.
+    m = mujoco.MjModel.from_xml_string(mj.to_mjcf(p))
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = q, qd
+    mujoco.mj_forward(m, d)
+    M = np.zeros((7, 7))
+    mujoco.mj_fullM(m, d, M)
+    b = d.qfrc_bias.copy()
+    F = np.asarray(p.friction_viscous) * qd + np.asarray(p.friction_coulomb) * np.sign(qd)
+    ctx = C.LawContext(*(jnp.asarray(x) for x in (r, rd, rdd, e_k, ed_k, M, b, F)))
+    law, s = ctrl.law(st, gains, ctx, opts, h)
+    u = np.asarray(law.at(jnp.asarray(e_k), jnp.asarray(ed_k)))
+
+    g = {f: np.asarray(getattr(gains, f)) for f in C.GAIN_FIELDS}
+    series = np.vstack([past, e_k])[::-1]  # newest first
+    D = lambda nu: np.array([_hand_gl(series[:, j], nu[j] if np.ndim(nu) else nu, h) for j in range(7)])
+    mu = g["mu"]
+    u_fpid = g["kp"] * e_k + g["ki"] * D(-mu) + g["kd"] * D(mu)
+    integral = h * np.sum(past**2 * np.sign(past), axis=0)
+    s_hand = ed_k + g["alpha"] * D(mu) + g["lam"] * integral
+    c = g["alpha"] * (mu if eq8 == "paper" else 1.0)
+    u_eq = M @ (rdd + c * D(mu + 1) + g["lam"] * e_k**2 * np.sign(e_k)) + b + F
+    u_nfsmc = u_eq + g["ks"] * np.sign(s_hand)
+    expected = {"FPID": u_fpid, "NFSMC": u_nfsmc, "NCFPIDSMC": u_fpid + u_nfsmc}[name]
+    np.testing.assert_allclose(u, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
+    np.testing.assert_allclose(s, s_hand, rtol=1e-9, atol=1e-12)
+
+
+def test_baseline_laws_match_hand_computation():
+    rng = np.random.default_rng(1)
+    p = mj.etsmarse_params()
+    gains = C.make_gains(kp=50.0, ki=5.0, kd=8.0, mu=1.0, alpha=0.0, lam=3.0, ks=2.0)
+    q, qd = rng.uniform(0.2, 1.0, 7), rng.normal(0, 0.5, 7)
+    r, rd, rdd = rng.normal(0, 0.5, 7), rng.normal(0, 0.5, 7), rng.normal(0, 0.5, 7)
+    M, b = mj.dynamics.dynamics_terms(p, jnp.asarray(q), jnp.asarray(qd))
+    F = mj.joint_friction(p, jnp.asarray(qd))
+    ctx = C.LawContext(*(jnp.asarray(x) for x in (r, rd, rdd, r - q, rd - qd, M, b, F)))
+    e, ed = r - q, rd - qd
+    M, b, F = np.asarray(M), np.asarray(b), np.asarray(F)
+    expect = {
+        "CTPD": M @ (rdd + 8 * ed + 50 * e) + b + F,
+        "SMC": M @ (rdd + 3 * ed) + b + F + 2 * np.sign(ed + 3 * e),
+        "PID": 50 * e + 5 * (0.02 * 3 + 1e-3 * e) + 8 * ed,  # integral holds 3 pushes of 0.02 at h = 1e-3
+    }
+    for name, ref in expect.items():
+        ctrl = C.get_controller(name)
+        st = ctrl.init(p, gains, 1e-3, C.ControlOptions(), jnp.zeros(7), jnp.zeros(7))
+        for _ in range(3):
+            st = ctrl.update(st, gains, jnp.full(7, 20.0), 1e-3, C.ControlOptions())
+        law, _ = ctrl.law(st, gains, ctx, C.ControlOptions(), 1e-3)
+        np.testing.assert_allclose(law.at(jnp.asarray(e), jnp.asarray(ed)), ref, rtol=1e-10, err_msg=name)
+
+
+def _run(ctrl_name, gains, ref, duration, cfg, options=C.ControlOptions(), plant=None, q0=None, qd0=None, key=None):
+    p = mj.ideal(mj.etsmarse_params()) if plant is None else plant
+    ctrl = C.get_controller(ctrl_name)
+    f = jax.jit(lambda pl, g: R.rollout(pl, pl, ctrl, g, ref, duration, key, cfg=cfg, options=options, q0=q0, qd0=qd0))
+    return f(p, gains)
+
+
+CT_GAINS = C.make_gains(kp=100.0, ki=0.0, kd=20.0, mu=1.0, alpha=0.0, lam=0.0, ks=0.0)
+
+
+def test_computed_torque_with_exact_model_tracks():
+    """Exact model, no disturbance, starting on the reference: only the discretisation is left
+    (O(h): the model terms lag one step / the torque is held). Tolerance 1e-3 rad (0.06 deg) at
+    1 kHz over the 5 s hand-to-mouth movement."""
+    ref = RF.hand_to_mouth()
+    r0, rd0, _ = ref(0.0)
+    for mode, tol in (("continuous", 1e-3), ("sampled", 1e-3)):
+        tr = _run("CTPD", CT_GAINS, ref, 5.0, R.LoopConfig(mode=mode, h=1e-3, substeps=4), q0=r0, qd0=rd0)
+        err = float(jnp.abs(tr.e).max())
+        print(f"CT-PD exact model, {mode}: max |e| = {err:.2e} rad over 5 s")
+        assert not bool(tr.diverged)
+        assert err < tol, f"{mode}: max |e| = {err:.3e}"
+
+
+def test_continuous_mode_converges_with_h():
+    """NCFPIDSMC at the paper's gains: q(0.5 s) against a fine-step solution, fitted order ~1.
+
+    The arm starts on the reference velocity: from the paper's start (de/dt(0) = 1 rad/s) the
+    D^{mu+1} term of the law is an impulse at t = 0 (its first torque grows like 1/h), and the
+    limit h -> 0 is not a continuous function of h there (see results/paper/README.md)."""
+    g = C.paper_gains()
+    opts = C.ControlOptions(memory_s=0.25)
+    hs = [2e-3, 1e-3, 5e-4]
+    finals = {}
+    for h in hs + [1.25e-4]:
+        tr = _run("NCFPIDSMC", g, RF.sine(), 0.5, R.LoopConfig(mode="continuous", h=h), options=opts,
+                  qd0=jnp.ones(7))
+        assert not bool(tr.diverged)
+        finals[h] = np.asarray(tr.q[-1])
+    errs = np.array([np.abs(finals[h] - finals[1.25e-4]).max() for h in hs])
+    order = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+    print(f"continuous mode: |q(0.5) - q_fine(0.5)| = {errs}, fitted order {order:.2f}")
+    assert errs[0] > errs[1] > errs[2]
+    assert 0.7 < order < 1.5, f"fitted order {order:.2f}"
+
+
+def test_sampled_mode_approaches_continuous_as_rate_grows():
+    ref = RF.sine(amplitude=0.5)
+    fine = _run("CTPD", CT_GAINS, ref, 1.0, R.LoopConfig(mode="continuous", h=1e-4))
+    q_fine = np.asarray(fine.q[-1])
+    diffs = []
+    for rate in (250.0, 1000.0, 4000.0):
+        tr = _run("CTPD", CT_GAINS, ref, 1.0, R.LoopConfig(mode="sampled", h=1 / rate, substeps=2))
+        diffs.append(np.abs(np.asarray(tr.q[-1]) - q_fine).max())  # sampled q[-1] is at 1 - 1/rate
+    print("sampled vs continuous at t ~ 1 s:", diffs)
+    assert diffs[0] > diffs[1] > diffs[2]
+    assert diffs[2] < 0.1 * diffs[0]
+
+
+def test_paper_gains_diverge_in_sampled_mode_and_are_reported():
+    tr = _run("NCFPIDSMC", C.paper_gains(), RF.sine(), 0.05, R.LoopConfig(mode="sampled", h=1e-3, substeps=4))
+    assert bool(tr.diverged)
+    assert 0.0 <= float(tr.diverged_time) <= 0.02
+    assert 0 <= int(tr.diverged_joint) < 7
+    for leaf in (tr.q, tr.qd, tr.e, tr.u, tr.s):
+        assert np.isfinite(np.asarray(leaf)).all(), "outputs of a diverged rollout must stay finite"
+
+
+def test_continuous_mode_refuses_saturation():
+    with pytest.raises(ValueError, match="sampled"):
+        R.rollout(mj.etsmarse_params(), mj.etsmarse_params(), C.CTPD, CT_GAINS, RF.sine(), 0.01,
+                  cfg=R.LoopConfig(mode="continuous"))
+
+
+def test_workspace_check():
+    p = mj.etsmarse_params()
+    bad = RF.workspace_violations(RF.sine(), p, 10.0)
+    assert {v["joint"] for v in bad} >= {1, 2, 4}  # sin(t) goes negative; those ranges start at 0
+    assert RF.workspace_violations(RF.hand_to_mouth(), p, 5.0) == []
+
+
+def test_min_jerk_derivatives_match_finite_differences():
+    ref = RF.min_jerk(jnp.zeros(7), jnp.ones(7), 2.0)
+    t, eps = 0.7, 1e-6
+    r, rd, rdd = ref(t)
+    np.testing.assert_allclose(rd, (ref(t + eps)[0] - ref(t - eps)[0]) / (2 * eps), rtol=1e-6)
+    np.testing.assert_allclose(rdd, (ref(t + eps)[1] - ref(t - eps)[1]) / (2 * eps), rtol=1e-5)
+    np.testing.assert_allclose(ref(2.0)[0], np.ones(7))
+
+
+def test_metrics_closed_forms():
+    n, h = 1000, 1e-3
+    t = jnp.arange(n) * h
+    e = jnp.tile(jnp.where(t < 0.5, 0.2, -0.1)[:, None], (1, 7))
+    u = jnp.tile(jnp.where(jnp.arange(n) % 2 == 0, 1.0, -1.0)[:, None], (1, 7))
+    z = jnp.zeros((n, 7))
+    tr = R.Trajectory(t, z, z, jnp.tile(jnp.sin(t)[:, None], (1, 7)), e, u, z, False, jnp.inf, -1)
+    m = compute_metrics(tr)
+    np.testing.assert_allclose(m["rmse"], np.sqrt(0.5 * 0.04 + 0.5 * 0.01), rtol=1e-12)
+    np.testing.assert_allclose(m["iae"], 0.5 * 0.2 + 0.5 * 0.1, rtol=1e-9)
+    np.testing.assert_allclose(m["itae"], 0.2 * 0.125 + 0.1 * 0.375, rtol=5e-3)
+    np.testing.assert_allclose(m["max_abs_error"], 0.2)
+    np.testing.assert_allclose(m["overshoot"], 0.1)  # after the sign change, |e| = 0.1
+    np.testing.assert_allclose(m["settling_time"], 1.0)  # never inside the band
+    np.testing.assert_allclose(m["chattering"], 2.0 * (n - 1) / (n * h), rtol=1e-12)
+    np.testing.assert_allclose(m["peak_torque"], 1.0)
+
+
+@pytest.mark.parametrize(
+    "field, value, words",
+    [("kp", -1.0, "negative"), ("mu", 2.5, "outside"), ("mu", 0.0, "outside"), ("kd", np.nan, "NaN")],
+)
+def test_bad_gains_are_refused(field, value, words):
+    g = C.paper_gains()._replace(**{field: jnp.full(7, value)})
+    with pytest.raises(ValueError, match=words):
+        C.validate_gains(g)
+    with pytest.raises(ValueError, match="shape"):
+        C.make_gains(kp=np.ones(6), ki=1, kd=1, mu=1.5, alpha=1, lam=1, ks=1)
