@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: main test test-slow bench
+.PHONY: main test test-slow bench paper
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,5 +21,9 @@ test: $(VENV)/.installed
 test-slow: $(VENV)/.installed
 	$(PY) -m pytest -m slow
 
+paper: $(VENV)/.installed
+	$(VENV)/bin/marse-reproduce --out results/paper
+
 bench: $(VENV)/.installed
-	$(PY) benchmarks/plant.py
+	taskset -c 0 $(PY) benchmarks/plant.py --json results/bench/plant_cpu1core.json
+	$(PY) benchmarks/fractional.py --json results/bench/fractional_cpu.json

@@ -1,0 +1,333 @@
+"""`marse-reproduce`: the paper's simulation (section 'Simulation results'), in one or both loop modes.
+
+Scenario: paper gains (K_p 150, K_i 30, K_d 80, mu 1.5, alpha 30, lambda 15, K_s 25 on every joint),
+theta_d = sin(t) on every joint, zero initial state, with and without the disturbance
+E(t) = 0.5 randn of eq (38), for NFSMC, FPID and NCFPIDSMC. Plant: Table 3's arm with the documented
+friction, no saturation, no backlash (the paper gives neither); the controller's model is the same
+arm (eq 10 with the nominal F). Writes, per mode, figures in the manner of the paper's Figs 3-7 and
+`metrics.json`; with `--mode both` (default) a README.md that checks the paper's claims one by one.
+
+    marse-reproduce --out results/paper [--duration 10] [--mode both|continuous|sampled]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+CONTROLLER_NAMES = ("NCFPIDSMC", "NFSMC", "FPID")
+CASES = (("no_disturbance", 0.0), ("disturbance", 0.5))
+CONTROL_RATE_HZ = 1000.0
+PLANT_SUBSTEPS = 10
+SEED = 0
+
+
+def _scenario_params():
+    import numpy as np
+
+    import marse_jax as mj
+
+    plant = mj.etsmarse_params(torque_limit=np.full(7, np.inf), backlash=np.zeros(7))
+    return plant, plant
+
+
+def run_mode(mode: str, duration: float, log=print):
+    """Run the six rollouts of one mode; return (trajectories, metrics dict) as numpy."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import marse_jax as mj
+    from marse_jax import references as RF
+
+    plant, nominal = _scenario_params()
+    gains = mj.paper_gains()
+    ref = RF.sine()
+    trajs, entries = {}, {}
+    for name in CONTROLLER_NAMES:
+        ctrl = mj.get_controller(name)
+        for case, sigma in CASES:
+            cfg = mj.LoopConfig(mode=mode, h=1e-3 if mode == "continuous" else 1.0 / CONTROL_RATE_HZ,
+                                substeps=PLANT_SUBSTEPS, disturbance_sigma=sigma)
+            t0 = time.perf_counter()
+            f = jax.jit(lambda pl, nom, g, key: mj.rollout(pl, nom, ctrl, g, ref, duration, key, cfg=cfg))
+            tr = jax.tree.map(np.asarray, f(plant, nominal, gains, jax.random.PRNGKey(SEED)))
+            key = f"{name}/{case}"
+            trajs[key] = tr
+            entries[key] = _entry(tr)
+            status = (f"DIVERGED at t = {tr.diverged_time:.4f} s (joint {int(tr.diverged_joint) + 1})"
+                      if tr.diverged else f"RMSE {np.array2string(entries[key]['rmse'], precision=3)}")
+            log(f"[{mode}] {key:28s} {status}  ({time.perf_counter() - t0:.1f} s)")
+    return trajs, entries
+
+
+SWEEP_RATES_HZ = (1e3, 1e4, 1e5)
+SWEEP_DURATION_S = 0.02
+
+
+def rate_sweep(log=print):
+    """Sampled mode, paper gains, NCFPIDSMC: does the loop diverge at each controller rate?
+
+    Short runs (SWEEP_DURATION_S) with the GL memory cut to the run's length, so the history part
+    of the law is the same at every rate; the instability comes from the newest-sample weights."""
+    import jax
+    import numpy as np
+
+    import marse_jax as mj
+    from marse_jax import references as RF
+
+    plant, nominal = _scenario_params()
+    out = []
+    for rate in SWEEP_RATES_HZ:
+        cfg = mj.LoopConfig(mode="sampled", h=1.0 / rate, substeps=PLANT_SUBSTEPS)
+        opts = mj.ControlOptions(memory_s=SWEEP_DURATION_S)
+        f = jax.jit(lambda pl, g: mj.rollout(pl, pl, mj.get_controller("NCFPIDSMC"), g, RF.sine(), SWEEP_DURATION_S, cfg=cfg, options=opts))
+        tr = jax.tree.map(np.asarray, f(plant, mj.paper_gains()))
+        row = {"rate_hz": rate, "diverged": bool(tr.diverged),
+               "diverged_time_s": float(tr.diverged_time) if tr.diverged else None,
+               "diverged_after_samples": int(round(float(tr.diverged_time) * rate)) if tr.diverged else None,
+               "diverged_joint": int(tr.diverged_joint) + 1 if tr.diverged else None}
+        log(f"[rate sweep] NCFPIDSMC at {rate:8.0f} Hz: " + (f"diverged after {row['diverged_after_samples']} samples (joint {row['diverged_joint']})" if tr.diverged else "stable for 0.02 s"))
+        out.append(row)
+    return out
+
+
+def _entry(tr):
+    import jax.numpy as jnp
+    import numpy as np
+
+    from marse_jax.metrics import compute_metrics
+
+    n = len(tr.t)
+    if tr.diverged:  # metrics of the part before the divergence
+        n = max(int(np.searchsorted(tr.t, tr.diverged_time)), 2)
+    part = type(tr)(*[x[:n] if np.ndim(x) and np.shape(x)[0] == len(tr.t) else x for x in tr])
+    m = {k: np.asarray(v) for k, v in compute_metrics(jax_tree(part)).items()}
+    out = {k: m[k] for k in ("rmse", "max_abs_error", "itae", "settling_time", "peak_torque", "chattering", "iae", "overshoot", "rms_torque")}
+    last = tr.t >= tr.t[-1] - 1.0 + 1e-9
+    out["max_abs_error_last_1s"] = np.abs(tr.e[last]).max(axis=0)
+    out["diverged"] = bool(tr.diverged)
+    out["diverged_time"] = float(tr.diverged_time) if tr.diverged else None
+    out["diverged_joint"] = int(tr.diverged_joint) + 1 if tr.diverged else None
+    out["metrics_window_s"] = float(tr.t[n - 1])
+    return out
+
+
+def jax_tree(tr):
+    import jax.numpy as jnp
+
+    return type(tr)(*[jnp.asarray(x) for x in tr])
+
+
+def _jsonable(d):
+    import numpy as np
+
+    if isinstance(d, dict):
+        return {k: _jsonable(v) for k, v in d.items()}
+    if isinstance(d, np.ndarray):
+        v = d.tolist()
+        return [None if (isinstance(x, float) and not np.isfinite(x)) else x for x in v] if d.ndim == 1 else v
+    if isinstance(d, (np.floating, float)):
+        return float(d) if np.isfinite(d) else None
+    return d
+
+
+def plot_mode(trajs, mode, outdir):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    styles = {"NFSMC": ("tab:blue", "-"), "NCFPIDSMC": ("tab:red", "-"), "FPID": ("tab:green", "--")}
+
+    def figure(field, ylabel, fname, keys, title, ref=False):
+        fig, axes = plt.subplots(7, 1, figsize=(7.5, 11), sharex=True)
+        for key in keys:
+            tr = trajs[key]
+            name = key.split("/")[0]
+            n = len(tr.t)
+            if tr.diverged:
+                n = max(int(np.searchsorted(tr.t, tr.diverged_time)), 1)
+            color, ls = styles[name]
+            label = key.replace("/", ", ") + (f" (diverged at {tr.diverged_time:.3f} s, joint {int(tr.diverged_joint) + 1})" if tr.diverged else "")
+            for j, ax in enumerate(axes):
+                ax.plot(tr.t[:n], getattr(tr, field)[:n, j], color=color, ls=ls, lw=0.9, label=label if j == 0 else None)
+                if tr.diverged:
+                    ax.axvline(tr.diverged_time, color=color, ls=":", lw=0.8)
+        if ref:
+            tr = trajs[keys[0]]
+            for j, ax in enumerate(axes):
+                ax.plot(tr.t, tr.q_des[:, j], "k:", lw=0.9, label="reference sin(t)" if j == 0 else None)
+        for j, ax in enumerate(axes):
+            ax.set_ylabel(f"{ylabel}{j + 1}", fontsize=8)
+            ax.tick_params(labelsize=7)
+        axes[0].legend(fontsize=6, loc="upper right")
+        axes[0].set_title(f"{title} [{mode} mode]", fontsize=9)
+        axes[-1].set_xlabel("t [s]")
+        fig.tight_layout()
+        fig.savefig(os.path.join(outdir, fname), dpi=80)
+        plt.close(fig)
+
+    pair = ["NFSMC/no_disturbance", "NCFPIDSMC/no_disturbance"]
+    figure("q", "θ", "fig3_positions.png", pair, "Fig 3: position tracking, NFSMC and NCFPIDSMC", ref=True)
+    figure("e", "e", "fig4_errors.png", pair, "Fig 4: tracking error")
+    figure("qd", "θ̇", "fig5_velocities.png", pair, "Fig 5: joint velocities")
+    figure("u", "u", "fig6_torques.png", pair, "Fig 6: control torque")
+    figure("e", "e", "fig7_noise.png", ["NCFPIDSMC/no_disturbance", "NCFPIDSMC/disturbance"],
+           "Fig 7: NCFPIDSMC error without and with E(t) = 0.5 randn")
+    figure("e", "e", "fpid_errors.png", ["FPID/no_disturbance", "FPID/disturbance"], "FPID error without and with E(t)")
+
+
+def scenario_dict(mode, duration):
+    import marse_jax as mj
+    from marse_jax import references as RF
+
+    plant, _ = _scenario_params()
+    return {
+        "reference": "sin(t) on every joint", "initial_state": "q = 0, qd = 0", "duration_s": duration,
+        "gains": "paper (K_p 150, K_i 30, K_d 80, mu 1.5, alpha 30, lambda 15, K_s 25)",
+        "options": mj.ControlOptions()._asdict(),
+        "mode": mode,
+        "step_s": 1e-3 if mode == "continuous" else 1.0 / CONTROL_RATE_HZ,
+        "plant": "Table 3 arm + documented friction; no saturation, no backlash",
+        "plant_integrator": "linearly implicit Euler (continuous)" if mode == "continuous" else f"RK4, {PLANT_SUBSTEPS} substeps per control period",
+        "controller_rate_hz": None if mode == "continuous" else CONTROL_RATE_HZ,
+        "disturbance": {"sigma": 0.5, "shared_across_joints": True, "seed": SEED, "held_per": "step / control period"},
+        "workspace_violations": RF.workspace_violations(RF.sine(), plant, duration),
+    }
+
+
+def write_mode(outdir, mode, duration, trajs, entries, sweep=None):
+    os.makedirs(outdir, exist_ok=True)
+    plot_mode(trajs, mode, outdir)
+    doc = {"scenario": scenario_dict(mode, duration), "mode": mode, "controllers": _jsonable(entries)}
+    if sweep is not None:
+        doc["rate_sweep"] = {"controller": "NCFPIDSMC", "duration_s": SWEEP_DURATION_S, "memory_s": SWEEP_DURATION_S, "runs": sweep}
+    with open(os.path.join(outdir, "metrics.json"), "w") as f:
+        json.dump(doc, f, indent=1)
+    return doc
+
+
+def claims_readme(docs, duration) -> str:
+    """The paper's statements, one by one, checked against the metrics of each mode."""
+    import numpy as np
+
+    def fmt(v):
+        return "[" + ", ".join(f"{x:.3g}" if x is not None else "n/a" for x in v) + "]"
+
+    lines = [
+        "# The paper's simulation, reproduced in two loop modes",
+        "",
+        "Generated by `marse-reproduce --out results/paper` (`make paper`); every number below is read",
+        "from `continuous/metrics.json` and `sampled/metrics.json` beside this file. Scenario: paper",
+        f"gains, theta_d = sin(t), zero initial state, {duration:g} s, Table 3 arm with the documented friction",
+        "(no saturation, no backlash), controller model = plant, disturbance E(t) = 0.5 randn (eq 38,",
+        "one draw for all joints, as randn(1,1) reads) or none. Continuous mode: the law's part affine in",
+        "the new error implicit, h = 1 ms. Sampled mode: 1 kHz controller, torque held, plant RK4 at 0.1 ms.",
+        "",
+        "Note: sin(t) leaves Table 1's workspace (joints 1, 2, 4 go negative, joint 6 above 20 deg); the",
+        "paper ignores that and so does this reproduction (the arm has no joint limits here).",
+        "",
+    ]
+    for mode, doc in docs.items():
+        c = doc["controllers"]
+        g = lambda k, f: c[k][f]
+        lines += [f"## {mode} mode", "", "| run | diverged | RMSE per joint [rad] | max abs e, last 1 s [rad] | peak torque [N m] |",
+                  "| --- | --- | --- | --- | --- |"]
+        for k, v in c.items():
+            div = f"yes, t = {v['diverged_time']:.4f} s, joint {v['diverged_joint']}" if v["diverged"] else "no"
+            lines.append(f"| {k} | {div} | {fmt(v['rmse'])} | {fmt(v['max_abs_error_last_1s']) if not v['diverged'] else 'n/a'} | {fmt(v['peak_torque'])} |")
+        lines.append("")
+        nc, nf, fp = "NCFPIDSMC/no_disturbance", "NFSMC/no_disturbance", "FPID/no_disturbance"
+        ncd, fpd = "NCFPIDSMC/disturbance", "FPID/disturbance"
+        any_div = lambda ks: any(c[k]["diverged"] for k in ks)
+
+        def verdict(cond):
+            return "**holds**" if cond else "**does not hold**"
+
+        claims = []
+        if any_div([nc, nf]):
+            claims.append(("NCFPIDSMC tracks better than NFSMC (Fig 3)", "cannot be judged: " + ", ".join(k for k in (nc, nf) if c[k]["diverged"]) + " diverged"))
+        else:
+            better = np.mean(g(nc, "rmse")) < np.mean(g(nf, "rmse"))
+            claims.append(("NCFPIDSMC tracks better than NFSMC (Fig 3)", f"{verdict(better)}: mean RMSE {np.mean(g(nc, 'rmse')):.3g} vs {np.mean(g(nf, 'rmse')):.3g} rad"))
+        for k, nm in ((nc, "NCFPIDSMC"), (nf, "NFSMC")):
+            if c[k]["diverged"]:
+                claims.append((f"{nm}: tracking error converges to zero (Fig 4)", f"**does not hold**: diverged at t = {c[k]['diverged_time']:.4f} s (joint {c[k]['diverged_joint']})"))
+            else:
+                m = max(g(k, "max_abs_error_last_1s"))
+                claims.append((f"{nm}: tracking error converges to zero (Fig 4)", f"{verdict(m < 1e-2)}: max |e| over the last second {m:.3g} rad (criterion < 0.01 rad)"))
+        if not c[nc]["diverged"]:
+            ov = max(g(nc, "overshoot"))
+            if ov == 0 and max(g(nc, "max_abs_error_last_1s")) > 1e-2:
+                claims.append(("NCFPIDSMC: overshoot close to zero (Fig 4)", "**not meaningful**: the error never changes sign because the joints never reach the reference"))
+            else:
+                claims.append(("NCFPIDSMC: overshoot close to zero (Fig 4)", f"{verdict(ov < 1e-2)}: largest |e| after the error first changes sign {ov:.3g} rad"))
+            pk = g(nc, "peak_torque")
+            claims.append(("NCFPIDSMC: control input bounded (Fig 6)", f"peak torque per joint {fmt(pk)} N m: bounded in this run, but far beyond any exoskeleton motor where it exceeds ~100 N m" if max(pk) > 100 else f"**holds**: peak torque {fmt(pk)} N m"))
+        if not any_div([nc, ncd]):
+            ratio = np.mean(g(ncd, "rmse")) / np.mean(g(nc, "rmse"))
+            claims.append(("NCFPIDSMC suppresses the random noise (Fig 7)", f"{verdict(ratio < 1.1)}: mean RMSE with E(t) / without = {ratio:.3g}"))
+        else:
+            claims.append(("NCFPIDSMC suppresses the random noise (Fig 7)", "**does not hold**: a NCFPIDSMC run diverged"))
+        if not any_div([fp, fpd, nc, ncd]):
+            rf = np.mean(g(fpd, "rmse")) / np.mean(g(fp, "rmse"))
+            rn = np.mean(g(ncd, "rmse")) / np.mean(g(nc, "rmse"))
+            claims.append(("FPID is not robust against disturbances; NCFPIDSMC is (abstract)", f"{verdict(rf > rn)}: RMSE ratio with/without E(t): FPID {rf:.3g}, NCFPIDSMC {rn:.3g}"))
+        lines += ["| the paper says | here |", "| --- | --- |"] + [f"| {a} | {b} |" for a, b in claims] + [""]
+        if "rate_sweep" in doc:
+            rs = doc["rate_sweep"]["runs"]
+            lines += [f"Controller-rate sweep (NCFPIDSMC, paper gains, {SWEEP_DURATION_S} s runs, GL memory {SWEEP_DURATION_S} s):", "",
+                      "| rate [Hz] | diverged | after samples | joint |", "| --- | --- | --- | --- |"]
+            lines += [f"| {r['rate_hz']:.0f} | {'yes' if r['diverged'] else 'no'} | {r['diverged_after_samples']} | {r['diverged_joint']} |" for r in rs]
+            lines += ["", "Why no rate helps: the newest sample enters the law with weight alpha mu T^-(mu+1) M (u_eq) and",
+                      "K_d T^-mu (FPID); a held torque over one period moves the joint by T^2 M^-1 times it, so the",
+                      "loop gain of the u_eq term alone is alpha mu T^(1-mu) = 45 T^-0.5, > 2 at every T < 500 s, and it",
+                      "grows as the rate grows. The paper's law can only be run as the continuous-time idealisation.", ""]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
+    ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10; the paper gives none)")
+    ap.add_argument("--mode", choices=["both", "continuous", "sampled"], default="both")
+    args = ap.parse_args(argv)
+    if not (args.duration > 0 and args.duration <= 600):
+        ap.error(f"--duration must be in (0, 600] s, got {args.duration}")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    modes = ["continuous", "sampled"] if args.mode == "both" else [args.mode]
+    results = {m: run_mode(m, args.duration) for m in modes}
+    sweep = rate_sweep() if "sampled" in modes else None
+    # Write everything into a temporary folder first, then move it into place: no half-written output.
+    parent = os.path.dirname(os.path.abspath(args.out)) or "."
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=".reproduce-")
+    try:
+        docs = {}
+        for m in modes:
+            sub = os.path.join(tmp, m) if args.mode == "both" else tmp
+            docs[m] = write_mode(sub, m, args.duration, *results[m], sweep=sweep if m == "sampled" else None)
+        if args.mode == "both":
+            with open(os.path.join(tmp, "README.md"), "w") as f:
+                f.write(claims_readme(docs, args.duration))
+        os.makedirs(args.out, exist_ok=True)
+        for name in os.listdir(tmp):
+            dst = os.path.join(args.out, name)
+            if os.path.isdir(dst):
+                shutil.rmtree(dst)
+            os.replace(os.path.join(tmp, name), dst)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(f"wrote {args.out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
