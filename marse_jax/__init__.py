@@ -4,7 +4,7 @@ Public names are re-exported here; the modules hold one topic each:
 ``params`` (the arm's parameter pytree), ``dynamics`` (kinematics, M, C, G), ``plant``
 (non-idealities and the integration step), ``mjcf`` (the MuJoCo model of the same arm),
 ``fractional`` (Grunwald-Letnikov operators), ``controllers`` (FPID, NFSMC, NCFPIDSMC and
-baselines), ``references``, ``rollout`` (the closed loop, two modes), ``metrics``.
+baselines), ``references``, ``loop`` (the closed loop, two modes), ``metrics``.
 """
 from .dynamics import bias_forces as bias_forces
 from .dynamics import forward_dynamics as forward_dynamics
@@ -38,6 +38,6 @@ from .controllers import paper_gains as paper_gains
 from .controllers import validate_gains as validate_gains
 from .dynamics import dynamics_terms as dynamics_terms
 from .metrics import compute_metrics as compute_metrics
-from .rollout import LoopConfig as LoopConfig
-from .rollout import Trajectory as Trajectory
-from .rollout import rollout as rollout
+from .loop import LoopConfig as LoopConfig
+from .loop import Trajectory as Trajectory
+from .loop import rollout as rollout

@@ -8,7 +8,7 @@ Every controller is a pair of pure functions over its own state pytree:
       u = u_bar + K_e e + K_ed de/dt,
   where u_bar holds everything else (the GL history before this instant, nonlinear switching
   terms, the model terms), and s is the sliding variable (zeros for laws without one). Writing the law this way lets the same controller run in the two loop
-  modes of :mod:`marse_jax.rollout`: sampled-data evaluates it at the measured error, the
+  modes of :mod:`marse_jax.loop`: sampled-data evaluates it at the measured error, the
   continuous-time mode treats the affine part implicitly.
 * ``update(state, gains, e, h, options) -> state``: push the error sample into the histories.
 

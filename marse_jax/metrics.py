@@ -1,4 +1,4 @@
-"""Per-joint performance metrics of a :class:`~marse_jax.rollout.Trajectory` (pure JAX, jit-able).
+"""Per-joint performance metrics of a :class:`~marse_jax.loop.Trajectory` (pure JAX, jit-able).
 
 Definitions (each returns a (7,) array; e = theta_d - theta, time from the trajectory):
 * rmse = sqrt(mean e^2); iae = int |e| dt; itae = int t |e| dt; ise = int e^2 dt;

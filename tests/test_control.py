@@ -9,7 +9,7 @@ from scipy.special import binom
 import marse_jax as mj
 from marse_jax import controllers as C
 from marse_jax import references as RF
-from marse_jax import rollout as R
+from marse_jax import loop as R
 from marse_jax.metrics import compute_metrics
 
 
