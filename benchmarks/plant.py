@@ -31,6 +31,9 @@ def bench_ours(params, batch, n_steps, method, dtype, repeats=3):
     q0 = jnp.tile(jnp.array([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2], dtype), (batch, 1))
     qd0 = jnp.zeros_like(q0)
     stepper = jax.vmap(lambda q, qd, u: mj.step(p, q, qd, u, h, method=method))
+    if batch == 1:  # one rollout: no batch axis at all (what a single simulation runs)
+        tau, q0, qd0 = tau[0], q0[0], qd0[0]
+        stepper = lambda q, qd, u: mj.step(p, q, qd, u, h, method=method)
 
     def run(q, qd):
         def body(c, _):

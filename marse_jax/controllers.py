@@ -88,7 +88,7 @@ class ControlOptions(NamedTuple):
             raise ValueError(f"ControlOptions.eq8 = {self.eq8!r}; use 'paper' or 'derivative'")
         if self.sign not in ("exact", "tanh", "sat"):
             raise ValueError(f"ControlOptions.sign = {self.sign!r}; use 'exact', 'tanh' or 'sat'")
-        if self.sign != "exact" and not self.phi > 0:
+        if self.sign != "exact" and isinstance(self.phi, (int, float)) and not self.phi > 0:
             raise ValueError(f"ControlOptions.phi = {self.phi}; a boundary layer needs phi > 0")
         if self.fractional not in ("gl", "caputo"):
             raise ValueError(f"ControlOptions.fractional = {self.fractional!r}; use 'gl' or 'caputo'")

@@ -59,6 +59,8 @@ class LoopConfig(NamedTuple):
     q_bound: float = 100.0  # divergence: |q| beyond this (rad) ...
     qd_bound: float = 1e4  # ... or |qd| beyond this (rad/s)
     friction_smooth: float = 0.0  # > 0: tanh(qd/width) for the plant's Coulomb sign
+    checkpoint_every: int = 0  # > 0: rematerialise blocks of this many steps in reverse mode
+    integrator: str = "rk4"  # sampled mode's plant integrator: "rk4" or "euler" (semi-implicit)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -162,8 +164,31 @@ def rollout(
         out = keep(out, frozen)
         return (q1, v1, y1, st1, div, t_div, j_div), out
 
-    (_, _, _, _, div, t_div, j_div), (t, qs, vs, rs, es, us, ss) = jax.lax.scan(body, carry0, jnp.arange(n))
+    B = int(cfg.checkpoint_every)
+    if B > 0 and n > B:
+        # Gradient checkpointing: an outer scan over blocks of B steps stores only the carry at each
+        # block boundary; the inner scan over a block is recomputed in the backward pass.
+        nb = -(-n // B)
+        ks = jnp.arange(nb * B).reshape(nb, B)
+
+        @jax.checkpoint
+        def block(carry, kb):
+            return jax.lax.scan(body, carry, kb)
+
+        (_, _, _, _, div, t_div, j_div), outs = jax.lax.scan(block, carry0, ks)
+        outs = tuple(o.reshape((nb * B,) + o.shape[2:])[:n] for o in outs)
+        if nb * B != n:  # the padded steps ran past the end: recompute the flags without them
+            div, t_div, j_div = _flags_until(outs, n, cfg, t_div, j_div, div)
+    else:
+        (_, _, _, _, div, t_div, j_div), outs = jax.lax.scan(body, carry0, jnp.arange(n))
+    t, qs, vs, rs, es, us, ss = outs
     return Trajectory(t, qs, vs, rs, es, us, ss, div, t_div, j_div)
+
+
+def _flags_until(outs, n, cfg, t_div, j_div, div):
+    t = outs[0]
+    keep = t_div <= t[n - 1]
+    return div & keep, jnp.where(keep, t_div, jnp.inf), jnp.where(keep, j_div, -1)
 
 
 def _continuous_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st):
@@ -201,7 +226,7 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg,
     hp = T / cfg.substeps
 
     def sub(c, _):
-        return plant.step(plant_params, *c, u, hp, method="rk4", external=E, friction_smooth=cfg.friction_smooth), None
+        return plant.step(plant_params, *c, u, hp, method=cfg.integrator, external=E, friction_smooth=cfg.friction_smooth), None
 
     (q1, v1), _ = jax.lax.scan(sub, (q, v), None, length=cfg.substeps)
     return (q1, v1, y, st1), (tk, q, v, r, r - q, u, s)

@@ -1,0 +1,211 @@
+"""Scenario and gain configs (TOML): defaults, validation with messages that name the key, writing.
+
+Two kinds of file:
+* a gain file (``configs/paper.toml``, what ``marse-tune`` writes): ``controller`` and a
+  ``[gains]`` table, each gain one number or a list of 7;
+* a tuning config (``configs/default.toml``): ``[scenario]``, ``[loss]``, ``[train]``.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import tomllib
+
+import numpy as np
+
+from marse_jax.controllers import CONTROLLERS, GAIN_FIELDS
+
+GAIN_KEYS = tuple(k for k in GAIN_FIELDS if k != "mu_s")
+MU_RANGE = (0.0, 2.0)  # open interval; D^{mu+1} then has an order in (1, 3)
+
+
+class ConfigError(ValueError):
+    """A config value that cannot be used; the message names the key and the fix."""
+
+
+DEFAULTS = {
+    "scenario": {
+        "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 1.0, "mode": "sampled",
+        "control_rate": 1000.0, "substeps": 2, "disturbance_sigma": 0.5, "memory_s": 0.25,
+        "nominal_body_mass": 75.0, "body_mass": [50.0, 110.0], "friction_scale": [0.5, 1.5],
+    },
+    "loss": {
+        "ise_weight": 1.0, "effort_weight": 1e-4, "chattering_weight": 1e-4, "workspace_weight": 100.0,
+        "risk_fraction": 0.0,
+    },
+    "train": {
+        "init": "configs/tune_init.toml", "steps": 40, "seeds": 4, "eval_seeds": 16, "learning_rate": 0.05,
+        "clip_norm": 1.0, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
+        "tune": list(GAIN_KEYS), "checkpoint_every": 50, "seed": 0,
+    },
+}
+
+
+def _fail(key, msg, fix):
+    raise ConfigError(f"config key '{key}': {msg}; {fix}")
+
+
+def _number(key, v, lo=None, hi=None, lo_open=False, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        _fail(key, f"expected a number, got {v!r}", "give a number")
+    if not math.isfinite(v):
+        _fail(key, f"{v} is not finite", "give a finite number")
+    if integer and int(v) != v:
+        _fail(key, f"expected an integer, got {v}", "give a whole number")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        _fail(key, f"{v} is below the allowed range", f"use a value {'>' if lo_open else '>='} {lo}")
+    if hi is not None and v > hi:
+        _fail(key, f"{v} is above the allowed range", f"use a value <= {hi}")
+    return int(v) if integer else float(v)
+
+
+def _range(key, v, lo_open=0.0):
+    if not (isinstance(v, list) and len(v) == 2):
+        _fail(key, f"expected [low, high], got {v!r}", "give two numbers")
+    a, b = (_number(f"{key}[{i}]", x, lo=lo_open, lo_open=True) for i, x in enumerate(v))
+    if a > b:
+        _fail(key, f"low {a} > high {b}", "give [low, high] with low <= high")
+    return [a, b]
+
+
+def validate_tuning(cfg: dict) -> dict:
+    """Merge ``cfg`` over the defaults and check every key; raise ConfigError naming the key."""
+    unknown = set(cfg) - set(DEFAULTS)
+    if unknown:
+        _fail(sorted(unknown)[0], "unknown section", f"use only {sorted(DEFAULTS)}")
+    out = {}
+    for sec, defaults in DEFAULTS.items():
+        given = cfg.get(sec, {})
+        if not isinstance(given, dict):
+            _fail(sec, f"expected a table, got {given!r}", f"write [{sec}]")
+        bad = set(given) - set(defaults)
+        if bad:
+            _fail(f"{sec}.{sorted(bad)[0]}", "unknown key", f"valid keys of [{sec}] are {sorted(defaults)}")
+        out[sec] = {**defaults, **given}
+    s, l, t = out["scenario"], out["loss"], out["train"]
+    if s["controller"] not in CONTROLLERS:
+        _fail("scenario.controller", f"unknown controller {s['controller']!r}", f"use one of {list(CONTROLLERS)}")
+    if s["reference"] not in ("hand_to_mouth", "sine"):
+        _fail("scenario.reference", f"unknown reference {s['reference']!r}", "use 'hand_to_mouth' or 'sine'")
+    if s["mode"] not in ("sampled", "continuous"):
+        _fail("scenario.mode", f"unknown mode {s['mode']!r}", "use 'sampled' or 'continuous'")
+    s["duration"] = _number("scenario.duration", s["duration"], lo=0.0, hi=60.0, lo_open=True)
+    s["control_rate"] = _number("scenario.control_rate", s["control_rate"], lo=10.0, hi=1e5)
+    s["substeps"] = _number("scenario.substeps", s["substeps"], lo=1, hi=100, integer=True)
+    s["disturbance_sigma"] = _number("scenario.disturbance_sigma", s["disturbance_sigma"], lo=0.0)
+    s["memory_s"] = _number("scenario.memory_s", s["memory_s"], lo=0.0, lo_open=True, hi=10.0)
+    s["nominal_body_mass"] = _number("scenario.nominal_body_mass", s["nominal_body_mass"], lo=0.0)
+    s["body_mass"] = _range("scenario.body_mass", s["body_mass"], lo_open=0.0)
+    s["friction_scale"] = _range("scenario.friction_scale", s["friction_scale"], lo_open=0.0)
+    if s["duration"] * s["control_rate"] < 10:
+        _fail("scenario.duration", "shorter than 10 control periods", "give a longer duration")
+    for k in ("ise_weight", "effort_weight", "chattering_weight", "workspace_weight"):
+        l[k] = _number(f"loss.{k}", l[k], lo=0.0)
+    l["risk_fraction"] = _number("loss.risk_fraction", l["risk_fraction"], lo=0.0, hi=1.0)
+    if not isinstance(t["init"], str):
+        _fail("train.init", f"expected a file name, got {t['init']!r}", "give the path of a gain file")
+    t["steps"] = _number("train.steps", t["steps"], lo=0, hi=100000, integer=True)
+    t["seeds"] = _number("train.seeds", t["seeds"], lo=1, hi=100000, integer=True)
+    t["eval_seeds"] = _number("train.eval_seeds", t["eval_seeds"], lo=1, hi=100000, integer=True)
+    t["learning_rate"] = _number("train.learning_rate", t["learning_rate"], lo=0.0, lo_open=True, hi=10.0)
+    t["clip_norm"] = _number("train.clip_norm", t["clip_norm"], lo=0.0, lo_open=True)
+    t["phi_start"] = _number("train.phi_start", t["phi_start"], lo=0.0, lo_open=True)
+    t["phi_end"] = _number("train.phi_end", t["phi_end"], lo=0.0, lo_open=True)
+    t["checkpoint_every"] = _number("train.checkpoint_every", t["checkpoint_every"], lo=0, integer=True)
+    t["seed"] = _number("train.seed", t["seed"], lo=0, integer=True)
+    if not isinstance(t["per_joint"], bool):
+        _fail("train.per_joint", f"expected true or false, got {t['per_joint']!r}", "write true or false")
+    if not (isinstance(t["tune"], list) and t["tune"] and all(k in GAIN_KEYS for k in t["tune"])):
+        _fail("train.tune", f"{t['tune']!r} is not a non-empty list of gain names", f"use names from {list(GAIN_KEYS)}")
+    return out
+
+
+def validate_gains_table(table: dict, where: str = "gains") -> dict:
+    """Check a [gains] table: every gain present, one number or 7, finite, >= 0, mu in (0, 2)."""
+    if not isinstance(table, dict):
+        _fail(where, f"expected a table, got {table!r}", "write a [gains] table")
+    bad = set(table) - set(GAIN_FIELDS)
+    if bad:
+        _fail(f"{where}.{sorted(bad)[0]}", "unknown gain", f"valid gains are {list(GAIN_FIELDS)}")
+    out = {}
+    for k in GAIN_FIELDS:
+        if k not in table:
+            if k == "mu_s":
+                continue
+            _fail(f"{where}.{k}", "missing", f"give {k} (one number, or a list of 7)")
+        v = table[k]
+        vals = v if isinstance(v, list) else [v]
+        if len(vals) not in (1, 7):
+            _fail(f"{where}.{k}", f"has {len(vals)} values", "give one number or a list of 7 (one per joint)")
+        nums = [_number(f"{where}.{k}", x) for x in vals]
+        if k in ("mu", "mu_s"):
+            if any(not (MU_RANGE[0] < x < MU_RANGE[1]) for x in nums):
+                _fail(f"{where}.{k}", f"{v} is outside ({MU_RANGE[0]}, {MU_RANGE[1]})", "choose 0 < mu < 2")
+        elif any(x < 0 for x in nums):
+            _fail(f"{where}.{k}", f"{v} has a negative value", "gains must be >= 0")
+        out[k] = nums[0] if len(nums) == 1 else nums
+    return out
+
+
+def load_toml(path: str) -> dict:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path!r} does not exist; give an existing path") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path!r} is not valid TOML: {exc}") from None
+
+
+def load_gain_file(path: str):
+    """(controller name, validated gains table) of a gain file."""
+    doc = load_toml(path)
+    unknown = set(doc) - {"controller", "gains", "meta"}
+    if unknown:
+        _fail(sorted(unknown)[0], f"unknown key in gain file {path}", "a gain file has controller, [gains] and [meta]")
+    name = doc.get("controller", "NCFPIDSMC")
+    if name not in CONTROLLERS:
+        _fail("controller", f"unknown controller {name!r} in {path}", f"use one of {list(CONTROLLERS)}")
+    if "gains" not in doc:
+        _fail("gains", f"missing in {path}", "add a [gains] table")
+    return name, validate_gains_table(doc["gains"])
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float, np.floating)):
+        return repr(float(v))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def gain_file_text(controller: str, gains: dict, meta: dict | None = None, comment: str = "") -> str:
+    lines = [f"# {c}" for c in comment.splitlines()] + [f"controller = {_toml_value(controller)}", "", "[gains]"]
+    for k in GAIN_FIELDS:
+        if k in gains:
+            v = gains[k]
+            v = [float(x) for x in np.ravel(v)]
+            lines.append(f"{k} = {_toml_value(v[0] if len(set(v)) == 1 else v)}")
+    if meta:
+        lines += ["", "[meta]"] + [f"{k} = {_toml_value(v)}" for k, v in meta.items()]
+    return "\n".join(lines) + "\n"
+
+
+def atomic_write(path: str, data, mode="w"):
+    """Write to a temporary file beside ``path`` and rename it into place."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".")
+    try:
+        with os.fdopen(fd, mode) as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise

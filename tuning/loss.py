@@ -1,0 +1,135 @@
+"""The tuning loss: closed-loop tracking cost, vmapped over noise seeds and plant draws.
+
+Per rollout (time averages over the run, joints summed):
+    cost = w_ise mean_t sum_j e_j^2 + w_u mean_t sum_j u_j^2 + w_tv sum_j TV(u_j) / T
+           + w_ws mean_t sum_j (max(0, q_j - q_max,j)^2 + max(0, q_min,j - q_j)^2)
+A diverged rollout costs DIVERGED_COST (and no gradient). The batch loss is the mean cost, or with
+``risk_fraction`` f > 0 the mean of the worst ceil(f n) costs (a CVaR-like risk-averse aggregate).
+
+Gains are optimised in an unconstrained space: log of every positive gain, and for mu a logistic
+map onto (MU_LO, MU_HI) inside (0, 2).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import marse_jax as mj
+from marse_jax import references as RF
+from marse_jax.controllers import GAIN_FIELDS, ControlOptions, Gains
+
+DIVERGED_COST = 1e3
+MU_LO, MU_HI = 0.05, 1.95
+
+
+class Scenario(NamedTuple):
+    """Everything static about a tuning problem (built once from a validated config)."""
+
+    controller: object
+    reference: object
+    duration: float
+    loop: mj.LoopConfig
+    options: ControlOptions
+    robot: mj.ArmParams  # the exoskeleton without a person (plant draws add one)
+    nominal: mj.ArmParams  # the controller's model
+    body_mass: tuple
+    friction_scale: tuple
+    weights: tuple  # (ise, effort, chattering, workspace)
+    risk_fraction: float
+
+
+def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
+    s, l, t = cfg["scenario"], cfg["loss"], cfg["train"]
+    mode = mode or s["mode"]
+    robot = mj.etsmarse_params()
+    if mode == "continuous":  # the implicit mode has no saturation or backlash
+        robot = robot._replace(torque_limit=jnp.full(7, jnp.inf), backlash=jnp.zeros(7))
+    h = 1.0 / s["control_rate"]
+    loop = mj.LoopConfig(mode=mode, h=h, substeps=s["substeps"], disturbance_sigma=s["disturbance_sigma"],
+                         checkpoint_every=t["checkpoint_every"])
+    ref = RF.hand_to_mouth() if s["reference"] == "hand_to_mouth" else RF.sine()
+    return Scenario(
+        controller=mj.get_controller(s["controller"]), reference=ref, duration=s["duration"], loop=loop,
+        options=ControlOptions(memory_s=s["memory_s"]), robot=robot,
+        nominal=mj.add_human_arm(robot, s["nominal_body_mass"]),
+        body_mass=tuple(s["body_mass"]), friction_scale=tuple(s["friction_scale"]),
+        weights=(l["ise_weight"], l["effort_weight"], l["chattering_weight"], l["workspace_weight"]),
+        risk_fraction=l["risk_fraction"],
+    )
+
+
+# ---- parametrisation ------------------------------------------------------------------------------
+
+
+def to_theta(gains: Gains, tune, per_joint: bool):
+    """Unconstrained parameters of the tuned gains: {name: (7,) or ()}."""
+    out = {}
+    for k in tune:
+        v = jnp.asarray(getattr(gains, k))
+        v = v if per_joint else v.mean()
+        if k in ("mu", "mu_s"):
+            x = (v - MU_LO) / (MU_HI - MU_LO)
+            out[k] = jnp.log(x) - jnp.log1p(-x)
+        else:
+            out[k] = jnp.log(jnp.maximum(v, 1e-12))
+    return out
+
+
+def from_theta(theta, base: Gains) -> Gains:
+    """Gains with the tuned fields replaced by the map of ``theta``; the rest from ``base``."""
+    vals = base._asdict()
+    for k, z in theta.items():
+        v = MU_LO + (MU_HI - MU_LO) * jax.nn.sigmoid(z) if k in ("mu", "mu_s") else jnp.exp(z)
+        vals[k] = jnp.broadcast_to(v, (7,))
+    if "mu" in theta and "mu_s" not in theta:
+        vals["mu_s"] = vals["mu"]
+    return Gains(**vals)
+
+
+# ---- draws and cost --------------------------------------------------------------------------------
+
+
+def draw(key, n: int, sc: Scenario):
+    """n plant draws (body mass and friction scale, uniform) and n noise keys, stacked."""
+    kb, kf, kn = jax.random.split(key, 3)
+    bm = jax.random.uniform(kb, (n,), minval=sc.body_mass[0], maxval=sc.body_mass[1], dtype=sc.robot.mass.dtype)
+    fs = jax.random.uniform(kf, (n,), minval=sc.friction_scale[0], maxval=sc.friction_scale[1], dtype=sc.robot.mass.dtype)
+    plants = jax.vmap(lambda b, f: mj.scale_params(mj.add_human_arm(sc.robot, b), 1.0, f))(bm, fs)
+    return plants, jax.random.split(kn, n), {"body_mass": bm, "friction_scale": fs}
+
+
+def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=False):
+    """(cost, diverged, trajectory) of one rollout. ``phi``: boundary-layer width (tanh sign)."""
+    opts = sc.options._replace(sign="exact") if exact_sign else sc.options._replace(sign="tanh", phi=phi)
+    tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts)
+    w_ise, w_u, w_tv, w_ws = sc.weights
+    ise = jnp.mean(jnp.sum(tr.e**2, axis=1))
+    effort = jnp.mean(jnp.sum(tr.u**2, axis=1))
+    tv = jnp.sum(jnp.abs(jnp.diff(tr.u, axis=0))) / sc.duration
+    over = jnp.maximum(tr.q - plant.q_max, 0.0) ** 2 + jnp.maximum(plant.q_min - tr.q, 0.0) ** 2
+    ws = jnp.mean(jnp.sum(over, axis=1))
+    cost = w_ise * ise + w_u * effort + w_tv * tv + w_ws * ws
+    cost = jnp.where(tr.diverged, DIVERGED_COST, cost)
+    return cost, tr.diverged, tr
+
+
+def aggregate(costs, risk_fraction: float):
+    if risk_fraction <= 0:
+        return jnp.mean(costs)
+    k = max(1, math.ceil(risk_fraction * costs.shape[0]))
+    return jnp.mean(jax.lax.top_k(costs, k)[0])
+
+
+def batch_loss(theta, base: Gains, plants, keys, phi, sc: Scenario):
+    """(loss, (costs, n_diverged)) over a batch of plant draws and noise keys."""
+    gains = from_theta(theta, base)
+    costs, div, _ = jax.vmap(lambda p, k: rollout_cost(gains, p, k, sc, phi))(plants, keys)
+    return aggregate(costs, sc.risk_fraction), (costs, jnp.sum(div))
+
+
+def gains_to_table(gains: Gains) -> dict:
+    return {k: np.asarray(getattr(gains, k)).tolist() for k in GAIN_FIELDS}

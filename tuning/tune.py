@@ -1,0 +1,322 @@
+"""`marse-tune`: gradient-based gain tuning of the closed loop (the README's main job).
+
+    marse-tune [--config configs/default.toml] [--out configs/tuned/default.toml] [--steps N]
+               [--seeds N] [--duration S] [--resume]
+
+Adam (optax, with global-norm clipping and a cosine schedule) on log-gains; the gradient of the
+batch loss (tuning/loss.py) by reverse mode through the rollout's scan, with block
+rematerialisation. The boundary layer tanh(s/phi) is annealed from phi_start to phi_end; the
+final gains are evaluated with the exact sign. A step whose loss or gradient is not finite, or in
+which a training rollout diverged, is rejected (not applied) and the learning rate for later steps
+is halved. Progress is printed every step; the optimiser state is checkpointed to OUT.ckpt.npz so
+that --resume continues to the same result. Outputs (written atomically, only at the end):
+OUT (the gains, schema of configs/paper.toml), OUT minus .toml plus .report.md / .report.json /
+.loss.png (loss curve and held-out metrics of the tuned gains against the initial and the paper's
+gains, in both loop modes).
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import sys
+import time
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="configs/default.toml", help="tuning config (TOML)")
+    ap.add_argument("--out", default="configs/tuned/default.toml", help="gain file to write")
+    ap.add_argument("--steps", type=int, help="override train.steps")
+    ap.add_argument("--seeds", type=int, help="override train.seeds")
+    ap.add_argument("--duration", type=float, help="override scenario.duration (s)")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt.npz")
+    ap.add_argument("--no-report", action="store_true", help="skip the held-out evaluation (tests)")
+    return ap.parse_args(argv)
+
+
+def load_config(args):
+    from tuning.config import ConfigError, load_gain_file, load_toml, validate_tuning
+
+    cfg = load_toml(args.config)
+    for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration)):
+        if val is not None:
+            cfg.setdefault(sec, {})[key] = val
+    cfg = validate_tuning(cfg)
+    init = cfg["train"]["init"]
+    if not os.path.isabs(init) and not os.path.exists(init):
+        alt = os.path.join(os.path.dirname(os.path.abspath(args.config)), os.path.basename(init))
+        init = alt if os.path.exists(alt) else init
+    name, table = load_gain_file(init)
+    if name != cfg["scenario"]["controller"]:
+        raise ConfigError(f"config key 'train.init': {init} holds gains of {name}, the scenario tunes "
+                          f"{cfg['scenario']['controller']}; give a gain file of that controller")
+    if not args.out.endswith(".toml"):
+        raise ConfigError(f"--out {args.out!r}: the gain file must end in .toml")
+    return cfg, table
+
+
+class Tuner:
+    """The optimisation state and its step, as pure functions compiled once."""
+
+    def __init__(self, cfg, init_table):
+        import jax
+        import jax.numpy as jnp
+        import optax
+
+        import marse_jax as mj
+        from tuning import loss as L
+
+        self.cfg, self.jax, self.jnp, self.L = cfg, jax, jnp, L
+        t = cfg["train"]
+        self.sc = L.make_scenario(cfg)
+        self.base = mj.make_gains(**init_table)
+        mj.validate_gains(self.base)
+        self.theta0 = L.to_theta(self.base, t["tune"], t["per_joint"])
+        self.steps = t["steps"]
+        schedule = optax.cosine_decay_schedule(t["learning_rate"], max(1, self.steps), alpha=0.1)
+        self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), optax.scale_by_adam(), optax.scale_by_schedule(schedule), optax.scale(-1.0))
+        self.key = jax.random.PRNGKey(t["seed"])
+        sc, base = self.sc, self.base
+
+        def vg(theta, key, phi):
+            plants, keys, _ = L.draw(key, t["seeds"], sc)
+            return jax.value_and_grad(L.batch_loss, has_aux=True)(theta, base, plants, keys, phi, sc)
+
+        self._vg = jax.jit(vg)
+        self._update = jax.jit(lambda g, s, th: self.opt.update(g, s, th))
+
+    def phi(self, step):
+        t = self.cfg["train"]
+        frac = step / max(1, self.steps - 1)
+        return t["phi_start"] * (t["phi_end"] / t["phi_start"]) ** frac
+
+    def init_state(self):
+        return {"theta": self.theta0, "opt": self.opt.init(self.theta0), "step": 0, "lr_scale": 1.0,
+                "history": []}
+
+    def step(self, state):
+        jax, jnp, optax_apply = self.jax, self.jnp, __import__("optax").apply_updates
+        k = state["step"]
+        key = jax.random.fold_in(self.key, k)
+        (loss, (costs, ndiv)), grad = self._vg(state["theta"], key, self.jnp.asarray(self.phi(k)))
+        gnorm = float(__import__("optax").global_norm(grad))
+        ok = bool(jnp.isfinite(loss)) and bool(jnp.isfinite(gnorm)) and int(ndiv) == 0
+        rec = {"step": k, "loss": float(loss), "grad_norm": gnorm, "diverged": int(ndiv), "accepted": ok,
+               "phi": self.phi(k)}
+        if ok:
+            upd, opt = self._update(grad, state["opt"], state["theta"])
+            upd = jax.tree.map(lambda u: u * state["lr_scale"], upd)
+            state = {**state, "theta": optax_apply(state["theta"], upd), "opt": opt}
+        else:
+            state = {**state, "lr_scale": state["lr_scale"] * 0.5}
+        state["history"] = state["history"] + [rec]
+        state["step"] = k + 1
+        return state, rec
+
+    def gains(self, state):
+        return self.L.from_theta(state["theta"], self.base)
+
+
+# ---- checkpoints ---------------------------------------------------------------------------------
+
+
+def save_checkpoint(path, tuner, state, fingerprint):
+    import jax
+    import numpy as np
+
+    from tuning.config import atomic_write
+
+    leaves = jax.tree.leaves((state["theta"], state["opt"]))
+    buf = io.BytesIO()
+    np.savez(buf, *[np.asarray(x) for x in leaves],
+             meta=np.array(json.dumps({"step": state["step"], "lr_scale": state["lr_scale"], "history": state["history"],
+                                       "fingerprint": fingerprint})))
+    atomic_write(path, buf.getvalue(), mode="wb")
+
+
+def load_checkpoint(path, tuner, fingerprint):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from tuning.config import ConfigError
+
+    if not os.path.exists(path):
+        raise ConfigError(f"--resume: no checkpoint {path!r}; run without --resume first")
+    z = np.load(path, allow_pickle=False)
+    meta = json.loads(str(z["meta"]))
+    if meta["fingerprint"] != fingerprint:
+        raise ConfigError(f"--resume: {path} was written for another config; remove it or run without --resume")
+    template = tuner.init_state()
+    treedef = jax.tree.structure((template["theta"], template["opt"]))
+    leaves = [jnp.asarray(z[f"arr_{i}"]) for i in range(treedef.num_leaves)]
+    theta, opt = jax.tree.unflatten(treedef, leaves)
+    return {"theta": theta, "opt": opt, "step": meta["step"], "lr_scale": meta["lr_scale"], "history": meta["history"]}
+
+
+# ---- evaluation and report ---------------------------------------------------------------------------
+
+
+def evaluate(cfg, gains, n_seeds, mode, log=print):
+    """Held-out metrics (seeds never used in training) of ``gains`` with the exact sign."""
+    import jax
+    import numpy as np
+
+    import marse_jax as mj
+    from tuning import loss as L
+
+    sc = L.make_scenario(cfg, mode=mode)
+    sc = sc._replace(loop=sc.loop._replace(checkpoint_every=0))
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg["train"]["seed"]), 10**6)  # training uses folds 0..steps-1
+    plants, keys, _ = L.draw(key, n_seeds, sc)
+
+    def one(p, k):
+        cost, div, tr = L.rollout_cost(gains, p, k, sc, exact_sign=True)
+        return cost, div, mj.compute_metrics(tr)
+
+    costs, div, m = jax.jit(jax.vmap(one))(plants, keys)
+    div = np.asarray(div)
+    ok = ~div
+    res = {"mode": mode, "n": int(n_seeds), "diverged": int(div.sum())}
+    if ok.any():
+        res["cost_mean"] = float(np.asarray(costs)[ok].mean())
+        for name in ("rmse", "max_abs_error", "peak_torque", "chattering"):
+            res[name] = np.asarray(m[name])[ok].mean(axis=0).tolist()
+    return res
+
+
+def write_outputs(args, cfg, tuner, state, evals, wall):
+    import numpy as np
+
+    from tuning.config import atomic_write, gain_file_text
+
+    stem = args.out[: -len(".toml")]
+    g = tuner.gains(state)
+    table = {k: np.asarray(getattr(g, k)).tolist() for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}
+    hist = state["history"]
+    text = gain_file_text(cfg["scenario"]["controller"], table,
+                          meta={"config": args.config, "steps": state["step"], "final_loss": hist[-1]["loss"] if hist else float("nan")},
+                          comment=f"Written by marse-tune from {args.config}; see {os.path.basename(stem)}.report.md")
+    report = {"config": cfg, "history": hist, "wall_time_s": wall, "evaluation": evals}
+    md = report_markdown(cfg, hist, evals, wall, args)
+    png = loss_png(hist)
+    atomic_write(args.out, text)
+    atomic_write(stem + ".report.json", json.dumps(report, indent=1, default=float))
+    atomic_write(stem + ".report.md", md)
+    if png is not None:
+        atomic_write(stem + ".loss.png", png, mode="wb")
+
+
+def loss_png(hist):
+    if not hist:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    steps = [r["step"] for r in hist]
+    ax.semilogy(steps, [r["loss"] for r in hist], "-o", ms=3, label="training loss (tanh boundary layer)")
+    rej = [r for r in hist if not r["accepted"]]
+    if rej:
+        ax.semilogy([r["step"] for r in rej], [r["loss"] for r in rej], "rx", label="rejected step")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def report_markdown(cfg, hist, evals, wall, args):
+    def fmt(v):
+        return "[" + ", ".join(f"{x:.3g}" for x in v) + "]"
+
+    lines = [f"# marse-tune report: {args.out}", "", f"Config `{args.config}`; {len(hist)} steps "
+             f"({sum(not r['accepted'] for r in hist)} rejected), wall time {wall:.0f} s.", ""]
+    if hist:
+        lines += [f"Training loss: {hist[0]['loss']:.4g} at step 0, {hist[-1]['loss']:.4g} at step {hist[-1]['step']}.", ""]
+    lines += ["Held-out evaluation (noise seeds and plant draws never used in training; exact sign):", "",
+              "| gains | mode | diverged / n | mean cost | RMSE per joint [rad] | peak torque [N m] |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, by_mode in evals.items():
+        for mode, r in by_mode.items():
+            if "rmse" in r:
+                lines.append(f"| {name} | {mode} | {r['diverged']} / {r['n']} | {r['cost_mean']:.4g} | {fmt(r['rmse'])} | {fmt(r['peak_torque'])} |")
+            else:
+                lines.append(f"| {name} | {mode} | {r['diverged']} / {r['n']} | all diverged | | |")
+    lines += ["", "The sampled mode is the scenario's (controller at "
+              f"{cfg['scenario']['control_rate']:g} Hz, torque saturated and held, backlash, RK4 plant); the continuous mode "
+              "drops saturation and backlash, which it cannot represent.", ""]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    args = _parse(argv)
+    from tuning.config import ConfigError
+
+    try:
+        cfg, init_table = load_config(args)
+    except ConfigError as exc:
+        print(f"marse-tune: {exc}", file=sys.stderr)
+        raise SystemExit(2)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import marse_jax as mj
+    from tuning.config import load_gain_file
+
+    fingerprint = json.dumps(cfg, sort_keys=True, default=str)
+    ckpt = args.out + ".ckpt.npz"
+    t_start = time.perf_counter()
+    tuner = Tuner(cfg, init_table)
+    try:
+        state = load_checkpoint(ckpt, tuner, fingerprint) if args.resume else tuner.init_state()
+    except ConfigError as exc:
+        print(f"marse-tune: {exc}", file=sys.stderr)
+        raise SystemExit(2)
+    print(f"marse-tune: {cfg['scenario']['controller']} on {cfg['scenario']['reference']}, {cfg['scenario']['mode']} mode, "
+          f"{cfg['scenario']['duration']:g} s rollouts, {cfg['train']['seeds']} seeds/step, {tuner.steps} steps"
+          + (f", resuming at step {state['step']}" if args.resume else ""), flush=True)
+    t0 = time.perf_counter()
+    done_at_start = state["step"]
+    while state["step"] < tuner.steps:
+        state, rec = tuner.step(state)
+        n_done = state["step"] - done_at_start
+        per = (time.perf_counter() - t0) / n_done
+        left = per * (tuner.steps - state["step"])
+        print(f"step {rec['step']:4d}/{tuner.steps}  loss {rec['loss']:.5g}  |grad| {rec['grad_norm']:.3g}  phi {rec['phi']:.3g}"
+              f"{'' if rec['accepted'] else '  REJECTED (' + str(rec['diverged']) + ' diverged)'}  ~{left:.0f} s left"
+              + ("  (includes compile)" if n_done == 1 else ""), flush=True)
+        if state["step"] % 5 == 0 or state["step"] == tuner.steps:
+            save_checkpoint(ckpt, tuner, state, fingerprint)
+    gains = tuner.gains(state)
+    final_table = {k: np.asarray(getattr(gains, k)) for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}
+    if not all(np.isfinite(v).all() for v in final_table.values()):
+        print("marse-tune: the tuned gains are not finite; nothing written", file=sys.stderr)
+        raise SystemExit(1)
+    evals = {}
+    if not args.no_report:
+        n_eval = cfg["train"]["eval_seeds"]
+        _, paper = load_gain_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs", "paper.toml"))
+        cands = {"tuned": gains, "initial": tuner.base, "paper": mj.make_gains(**paper)}
+        for name, g in cands.items():
+            evals[name] = {}
+            for mode in ("sampled", "continuous"):
+                r = evaluate(cfg, g, n_eval, mode)
+                evals[name][mode] = r
+                print(f"held-out {name:8s} {mode:10s}: diverged {r['diverged']}/{r['n']}"
+                      + (f", mean cost {r['cost_mean']:.4g}, RMSE {np.array2string(np.array(r['rmse']), precision=4)}" if "rmse" in r else ""), flush=True)
+    wall = time.perf_counter() - t_start
+    write_outputs(args, cfg, tuner, state, evals, wall)
+    print(f"marse-tune: wrote {args.out} ({wall:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
