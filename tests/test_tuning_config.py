@@ -1,0 +1,75 @@
+"""marse-tune's config checks: bad input is refused with the key named, and nothing is written."""
+import os
+
+import pytest
+
+from tuning import config as C
+from tuning import tune
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+GOOD_GAINS = 'controller = "NCFPIDSMC"\n[gains]\nkp = 1.0\nki = 1.0\nkd = 1.0\nmu = 0.5\nalpha = 1.0\nlam = 1.0\nks = 1.0\n'
+
+
+@pytest.mark.parametrize(
+    "gains_text, key",
+    [
+        (GOOD_GAINS.replace("kp = 1.0", "kp = -1.0"), "gains.kp"),
+        (GOOD_GAINS.replace("mu = 0.5", "mu = 2.5"), "gains.mu"),
+        (GOOD_GAINS.replace("ki = 1.0", "ki = nan"), "gains.ki"),
+        (GOOD_GAINS.replace("kd = 1.0", "kd = [1.0, 2.0]"), "gains.kd"),
+        (GOOD_GAINS.replace("ks = 1.0\n", ""), "gains.ks"),
+        (GOOD_GAINS + "kx = 3.0\n", "gains.kx"),
+    ],
+)
+def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_text, key):
+    init = _write(tmp_path, "init.toml", gains_text)
+    cfg = _write(tmp_path, "cfg.toml", f'[train]\ninit = "{init}"\nsteps = 1\n')
+    out = tmp_path / "out" / "g.toml"
+    with pytest.raises(SystemExit) as exc:
+        tune.main(["--config", cfg, "--out", str(out)])
+    assert exc.value.code == 2
+    assert f"'{key}'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "cfg_text, key",
+    [
+        ("[train]\nsteps = -3\n", "train.steps"),
+        ("[scenario]\nmode = \"fast\"\n", "scenario.mode"),
+        ("[scenario]\nduration = 0\n", "scenario.duration"),
+        ("[loss]\nrisk_fraction = 1.5\n", "loss.risk_fraction"),
+        ("[train]\nlearning_rate = nan\n", "train.learning_rate"),
+        ("[train]\ntune = [\"kp\", \"gain\"]\n", "train.tune"),
+        ("[trian]\nsteps = 3\n", "trian"),
+        ("[scenario]\nbody_mass = [110.0, 50.0]\n", "scenario.body_mass"),
+    ],
+)
+def test_bad_tuning_config_names_the_key(cfg_text, key):
+    with pytest.raises(C.ConfigError, match=key.replace(".", r"\.")):
+        C.validate_tuning(C.tomllib.loads(cfg_text))
+
+
+def test_shipped_configs_are_valid():
+    C.validate_tuning(C.load_toml(os.path.join(ROOT, "configs", "default.toml")))
+    for name in ("paper.toml", "tune_init.toml"):
+        ctrl, table = C.load_gain_file(os.path.join(ROOT, "configs", name))
+        assert ctrl == "NCFPIDSMC" and set(table) >= set(C.GAIN_KEYS)
+
+
+def test_gain_file_round_trip(tmp_path):
+    table = {"kp": [1.0, 2, 3, 4, 5, 6, 7], "ki": 0.5, "kd": 2.0, "mu": 0.7, "alpha": 3.0, "lam": 1.0, "ks": 0.1}
+    path = tmp_path / "g.toml"
+    C.atomic_write(str(path), C.gain_file_text("NCFPIDSMC", table, meta={"steps": 3}))
+    ctrl, back = C.load_gain_file(str(path))
+    assert ctrl == "NCFPIDSMC"
+    assert back["kp"] == [1.0, 2, 3, 4, 5, 6, 7] and back["mu"] == 0.7
+    assert [p for p in os.listdir(tmp_path) if p.startswith(".")] == []
