@@ -233,6 +233,12 @@ def claims_readme(docs, duration) -> str:
         "Note: sin(t) leaves Table 1's workspace (joints 1, 2, 4 go negative, joint 6 above 20 deg); the",
         "paper ignores that and so does this reproduction (the arm has no joint limits here).",
         "",
+        "Note on the continuous mode: from the paper's initial state (e(0) = 0 but de/dt(0) = 1 rad/s) the",
+        "D^{mu+1} e term of u_eq is an impulse at t = 0 (Grünwald-Letnikov = Riemann-Liouville with zero",
+        "history: D^2.5 of a ramp behaves like t^-1.5), so the first torque grows like 1/h and the limit",
+        "h -> 0 is delicate there; started on the reference velocity, the mode converges at a fitted order",
+        "of about 1.3 (tests/test_control.py::test_continuous_mode_converges_with_h).",
+        "",
     ]
     for mode, doc in docs.items():
         c = doc["controllers"]
