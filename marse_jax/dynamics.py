@@ -257,12 +257,41 @@ def dynamics_terms(params: ArmParams, q, qd):
     return _stack_matrix(M), jnp.stack(b)
 
 
-def forward_dynamics(params: ArmParams, q, qd, tau):
-    """qdd = M(q)^-1 (tau - C qd - G), eq (3), by an unrolled Cholesky solve."""
+def _forward_dynamics(params: ArmParams, q, qd, tau):
     links = _links(params, q)
     b = _newton_euler(links, _split(qd), None, _g(params))
     rhs = [tau[i] - b[i] for i in range(N_JOINTS)]
-    return jnp.stack(_cholesky_solve(_mass_matrix_entries(links), rhs))
+    M = _mass_matrix_entries(links)
+    return jnp.stack(_cholesky_solve(M, rhs)), M
+
+
+@jax.custom_vjp
+def forward_dynamics(params: ArmParams, q, qd, tau):
+    """qdd = M(q)^-1 (tau - C qd - G), eq (3), by an unrolled Cholesky solve.
+
+    Reverse mode uses the implicit-function form rather than differentiating the solve: with
+    ID(p, q, qd, qdd) = M qdd + C qd + G and lambda = M^-1 g (g the cotangent of qdd),
+    tau_bar = lambda and (p, q, qd)_bar = -(dID/d(p, q, qd))^T lambda: one Cholesky solve and the
+    vector-Jacobian product of one Newton-Euler pass, instead of the transpose of the whole
+    mass-matrix + factorisation graph (which XLA compiles very slowly).
+    """
+    return _forward_dynamics(params, q, qd, tau)[0]
+
+
+def _fd_fwd(params, q, qd, tau):
+    qdd, M = _forward_dynamics(params, q, qd, tau)
+    return qdd, (params, q, qd, qdd, M)
+
+
+def _fd_bwd(res, g):
+    params, q, qd, qdd, M = res
+    lam = jnp.stack(_cholesky_solve(M, [g[i] for i in range(N_JOINTS)]))
+    _, vjp = jax.vjp(lambda p_, q_, v_: inverse_dynamics(p_, q_, v_, qdd), params, q, qd)
+    p_bar, q_bar, qd_bar = vjp(-lam)
+    return p_bar, q_bar, qd_bar, lam
+
+
+forward_dynamics.defvjp(_fd_fwd, _fd_bwd)
 
 
 def solve_spd(A, b):

@@ -202,3 +202,25 @@ def test_grad_through_dynamics_matches_finite_difference():
         e = jnp.zeros(7).at[i].set(eps)
         fd = (f(p.mass + e) - f(p.mass - e)) / (2 * eps)
         np.testing.assert_allclose(g[i], fd, rtol=1e-6)
+
+
+def test_forward_dynamics_vjp_matches_finite_differences_in_state_and_torque():
+    """forward_dynamics has a custom reverse rule (implicit function); check it against central FD."""
+    p = _params(True)
+    qs, qds = _states(2, seed=9)
+    tau0 = jnp.asarray(np.random.default_rng(10).normal(0, 3, 7))
+    w = jnp.asarray(np.random.default_rng(11).normal(size=7))
+    f = lambda q, qd, tau: jnp.dot(w, mj.forward_dynamics(p, q, qd, tau))
+    for q, qd in zip(qs, qds):
+        q, qd = jnp.asarray(q), jnp.asarray(qd)
+        grads = jax.grad(f, argnums=(0, 1, 2))(q, qd, tau0)
+        eps = 1e-6
+        for arg, g in enumerate(grads):
+            for i in range(7):
+                e = jnp.zeros(7).at[i].set(eps)
+                args_p = [q, qd, tau0]
+                args_m = [q, qd, tau0]
+                args_p[arg] = args_p[arg] + e
+                args_m[arg] = args_m[arg] - e
+                fd = (f(*args_p) - f(*args_m)) / (2 * eps)
+                np.testing.assert_allclose(g[i], fd, rtol=1e-5, atol=1e-6 * max(1.0, abs(float(fd))))
