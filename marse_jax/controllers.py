@@ -212,12 +212,7 @@ def _peek_zero(hist, count, table):
 
 
 def fractional_update(st: FractionalState, e, h) -> FractionalState:
-    gl = fr.GLStream(
-        jax.vmap(lambda hist, x: jax.lax.dynamic_update_index_in_dim(hist, x, st.gl.count % hist.shape[-1], -1))(
-            st.gl.history, e
-        ),
-        st.gl.count + 1,
-    )
+    gl = fr.GLStream(jax.vmap(lambda hist, x: fr.gl_stream_push(hist, st.gl.count, x))(st.gl.history, e), st.gl.count + 1)
     return st._replace(gl=gl, integral=st.integral + h * e**2 * jnp.sign(e))
 
 

@@ -32,6 +32,7 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     import marse_jax as mj
+    from marse_jax.references import min_jerk
 
     plant = mj.etsmarse_params()
     model = mj.ideal(plant)
@@ -42,12 +43,7 @@ def main(argv=None):
     q_goal = lo + 0.6 * (hi - lo)
     T = args.duration
 
-    def reference(t):  # minimum-jerk reach from q_start to q_goal over the duration
-        s = jnp.clip(t / T, 0.0, 1.0)
-        b, bd, bdd = 10 * s**3 - 15 * s**4 + 6 * s**5, (30 * s**2 - 60 * s**3 + 30 * s**4) / T, (
-            60 * s - 180 * s**2 + 120 * s**3) / T**2
-        d = q_goal - q_start
-        return q_start + b * d, bd * d, bdd * d
+    reference = min_jerk(q_start, q_goal, T)
 
     kp, kd = 400.0, 40.0
 

@@ -294,12 +294,6 @@ def _fd_bwd(res, g):
 forward_dynamics.defvjp(_fd_fwd, _fd_bwd)
 
 
-def solve_spd(A, b):
-    """x = A^-1 b for a 7x7 symmetric positive definite A, by the same unrolled Cholesky."""
-    rows = [[A[i, j] for j in range(A.shape[1])] for i in range(A.shape[0])]
-    return jnp.stack(_cholesky_solve(rows, [b[i] for i in range(b.shape[0])]))
-
-
 def kinetic_energy(params: ArmParams, q, qd):
     """0.5 qd^T M(q) qd."""
     return 0.5 * qd @ mass_matrix(params, q) @ qd

@@ -100,11 +100,17 @@ def gl_stream_init(shape, L: int, dtype=jnp.float64) -> GLStream:
     return GLStream(jnp.zeros(tuple(shape) + (L,), dtype), jnp.zeros((), jnp.int32))
 
 
+def gl_stream_push(history, count, x):
+    """The ring buffer with sample ``x`` written at position ``count mod L``."""
+    L = history.shape[-1]
+    return jax.lax.dynamic_update_index_in_dim(history, jnp.asarray(x, history.dtype), count % L, axis=-1)
+
+
 def gl_stream_peek(state: GLStream, x, table):
     """D^mu_j at the step that ``x`` would be pushed, without changing the state: shape S + (n,)."""
     L = state.history.shape[-1]
     m = state.count % L
-    hist = jax.lax.dynamic_update_index_in_dim(state.history, x.astype(state.history.dtype), m, axis=-1)
+    hist = gl_stream_push(state.history, state.count, x)
     coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=1)  # (n, L)
     return jnp.einsum("...l,nl->...n", hist, coeff), hist
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -77,7 +78,7 @@ def workspace_violations(reference: Reference, params: ArmParams, duration, h=1e
     """Where ``reference`` leaves Table 1's joint ranges: a list of dicts, one per joint that does
     (joint number from 1, first time, the extreme value in degrees, the range in degrees)."""
     t = np.arange(0.0, duration + 1e-12, h)
-    r = np.asarray(jax_vmap_ref(reference, t))
+    r = np.asarray(jax.vmap(lambda tt: reference(tt)[0])(jnp.asarray(t)))
     lo, hi = np.asarray(params.q_min), np.asarray(params.q_max)
     out = []
     for j in range(7):
@@ -89,8 +90,3 @@ def workspace_violations(reference: Reference, params: ArmParams, duration, h=1e
                         "range_deg": [float(np.degrees(lo[j])), float(np.degrees(hi[j]))]})
     return out
 
-
-def jax_vmap_ref(reference: Reference, t):
-    import jax
-
-    return jax.vmap(lambda tt: reference(tt)[0])(jnp.asarray(t))

@@ -38,7 +38,6 @@ def _scenario_params():
 def run_mode(mode: str, duration: float, log=print):
     """Run the six rollouts of one mode; return (trajectories, metrics dict) as numpy."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     import marse_jax as mj
@@ -106,7 +105,7 @@ def _entry(tr):
     if tr.diverged:  # metrics of the part before the divergence
         n = max(int(np.searchsorted(tr.t, tr.diverged_time)), 2)
     part = type(tr)(*[x[:n] if np.ndim(x) and np.shape(x)[0] == len(tr.t) else x for x in tr])
-    m = {k: np.asarray(v) for k, v in compute_metrics(jax_tree(part)).items()}
+    m = {k: np.asarray(v) for k, v in compute_metrics(type(part)(*[jnp.asarray(x) for x in part])).items()}
     out = {k: m[k] for k in ("rmse", "max_abs_error", "itae", "settling_time", "peak_torque", "chattering", "iae", "overshoot", "rms_torque")}
     last = tr.t >= tr.t[-1] - 1.0 + 1e-9
     out["max_abs_error_last_1s"] = np.abs(tr.e[last]).max(axis=0)
@@ -115,12 +114,6 @@ def _entry(tr):
     out["diverged_joint"] = int(tr.diverged_joint) + 1 if tr.diverged else None
     out["metrics_window_s"] = float(tr.t[n - 1])
     return out
-
-
-def jax_tree(tr):
-    import jax.numpy as jnp
-
-    return type(tr)(*[jnp.asarray(x) for x in tr])
 
 
 def _jsonable(d):

@@ -97,18 +97,20 @@ class Tuner:
                 "history": []}
 
     def step(self, state):
-        jax, jnp, optax_apply = self.jax, self.jnp, __import__("optax").apply_updates
+        import optax
+
+        jax, jnp = self.jax, self.jnp
         k = state["step"]
         key = jax.random.fold_in(self.key, k)
         (loss, (costs, ndiv)), grad = self._vg(state["theta"], key, self.jnp.asarray(self.phi(k)))
-        gnorm = float(__import__("optax").global_norm(grad))
+        gnorm = float(optax.global_norm(grad))
         ok = bool(jnp.isfinite(loss)) and bool(jnp.isfinite(gnorm)) and int(ndiv) == 0
         rec = {"step": k, "loss": float(loss), "grad_norm": gnorm, "diverged": int(ndiv), "accepted": ok,
                "phi": self.phi(k)}
         if ok:
             upd, opt = self._update(grad, state["opt"], state["theta"])
             upd = jax.tree.map(lambda u: u * state["lr_scale"], upd)
-            state = {**state, "theta": optax_apply(state["theta"], upd), "opt": opt}
+            state = {**state, "theta": optax.apply_updates(state["theta"], upd), "opt": opt}
         else:
             state = {**state, "lr_scale": state["lr_scale"] * 0.5}
         state["history"] = state["history"] + [rec]
