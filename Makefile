@@ -13,7 +13,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 main: $(VENV)/.installed
-	$(VENV)/bin/marse-demo --out results/demo
+	$(VENV)/bin/marse-tune
 
 test: $(VENV)/.installed
 	$(PY) -m pytest

@@ -3,11 +3,14 @@
 Every controller is a pair of pure functions over its own state pytree:
 
 * ``init(nominal, gains, h, options, e0, ed0) -> state``
-* ``law(state, gains, ctx, options, h) -> (AffineLaw(u_bar, K_e, K_ed), s)``: the torque as an affine
-  function of the error at the instant the law is evaluated,
-      u = u_bar + K_e e + K_ed de/dt,
-  where u_bar holds everything else (the GL history before this instant, nonlinear switching
-  terms, the model terms), and s is the sliding variable (zeros for laws without one). Writing the law this way lets the same controller run in the two loop
+* ``law(state, gains, ctx, options, h) -> (AffineLaw, s)``: the torque as an affine function of
+  the error at the instant the law is evaluated,
+      u = u_bar + K_e e + K_ed de/dt + M(theta) a + C(theta, theta_dot) theta_dot + G(theta),
+      a = a_bar + A_e * e + A_ed * de/dt   (elementwise; the model part, absent for model-free laws),
+  where u_bar and a_bar hold everything else (the GL history before this instant, nonlinear
+  switching terms, the reference), and s is the sliding variable (zeros for laws without one).
+  The model part is kept as an acceleration so that the sampled-data loop evaluates it with one
+  Newton-Euler pass (M a + b = ID(theta, theta_dot, a)) and never forms M. Writing the law this way lets the same controller run in the two loop
   modes of :mod:`marse_jax.loop`: sampled-data evaluates it at the measured error, the
   continuous-time mode treats the affine part implicitly.
 * ``update(state, gains, e, h, options) -> state``: push the error sample into the histories.
@@ -110,27 +113,47 @@ def switch(s, options: ControlOptions):
 
 
 class LawContext(NamedTuple):
-    """Inputs of a law at the instant it is evaluated (all from the controller's nominal model)."""
+    """Inputs of a law at the instant it is evaluated."""
 
     r: jax.Array  # (7,) theta_d
     rd: jax.Array  # (7,) d theta_d / dt
     rdd: jax.Array  # (7,) d^2 theta_d / dt^2
     e: jax.Array  # (7,) the error used for nonlinear terms (current sample)
     ed: jax.Array  # (7,) its derivative
-    M: jax.Array  # (7, 7) nominal M(theta)
-    b: jax.Array  # (7,) nominal C(theta, theta_d) theta_d + G(theta)
-    F: jax.Array  # (7,) nominal friction F(theta_d)
+    F: jax.Array  # (7,) nominal friction F(theta_dot) of the controller's model
 
 
 class AffineLaw(NamedTuple):
-    """u = u_bar + K_e e + K_ed de/dt."""
+    """u = u_bar + K_e e + K_ed de/dt + [M a + b with a = a_bar + A_e * e + A_ed * de/dt].
+
+    The bracket (the nominal-model part) is present when ``a_bar`` is not None; M and b are the
+    controller's model at the measured state (see :meth:`at` and :meth:`resolve`)."""
 
     u_bar: jax.Array  # (7,)
     K_e: jax.Array  # (7, 7)
     K_ed: jax.Array  # (7, 7)
+    a_bar: jax.Array | None = None  # (7,) acceleration part of the model term
+    A_e: jax.Array | None = None  # (7,) its gain on e (diagonal)
+    A_ed: jax.Array | None = None  # (7,) its gain on de/dt (diagonal)
 
-    def at(self, e, ed):
-        return self.u_bar + self.K_e @ e + self.K_ed @ ed
+    def accel(self, e, ed):
+        return self.a_bar + self.A_e * e + self.A_ed * ed
+
+    def at(self, e, ed, model=None):
+        """The torque at (e, ed); ``model(a)`` returns M a + b of the nominal model (needed when
+        the law has a model part), e.g. ``lambda a: dynamics.inverse_dynamics(nominal, q, qd, a)``."""
+        u = self.u_bar + self.K_e @ e + self.K_ed @ ed
+        if self.a_bar is None:
+            return u
+        if model is None:
+            raise ValueError("this law has a nominal-model part: pass model(a) = M a + b, or resolve(M, b) first")
+        return u + model(self.accel(e, ed))
+
+    def resolve(self, M, b) -> "AffineLaw":
+        """The same law with the model part multiplied out (u = u_bar + K_e e + K_ed de/dt)."""
+        if self.a_bar is None:
+            return self
+        return AffineLaw(self.u_bar + M @ self.a_bar + b, self.K_e + M * self.A_e[None, :], self.K_ed + M * self.A_ed[None, :])
 
 
 class Controller(NamedTuple):
@@ -232,18 +255,17 @@ def _surface(st, gains, ctx, options, hist_surf):
     return ctx.ed + gains.alpha * d_mu + gains.lam * st.integral
 
 
-def _nfsmc_affine(st, gains, ctx, options, hist):
-    """NFSMC, eqs (10) + (22): M(r_dd + c alpha D^{mu+1} e + lambda e^2 sign e) + b + F + K_s sign(s).
+def _nfsmc_accel(st, gains, ctx, options, hist):
+    """NFSMC's u_eq, eq (10): M a + b (+ F) with a = r_dd + c alpha D^{mu+1} e + lambda e^2 sign e.
 
     c = mu ("paper", eq 8 as printed) or 1 ("derivative"). The D^{mu+1} e term is affine in e
-    (its newest-sample weight goes into K_e); the rest is evaluated at the context's error.
+    (its newest-sample weight is A_e); the rest is evaluated at the context's error.
+    Returns (a_bar, A_e, friction part of u_bar).
     """
     mus = _surface_mu(gains, options)
     c = gains.alpha * (mus if options.eq8 == "paper" else 1.0)
-    inner = ctx.rdd + c * hist[:, 2] + gains.lam * ctx.e**2 * jnp.sign(ctx.e)
-    u_eq_bar = ctx.M @ inner + ctx.b + (ctx.F if options.model_friction else 0.0)
-    K_e = ctx.M * (c * st.head[:, 2])[None, :]
-    return u_eq_bar, K_e
+    a_bar = ctx.rdd + c * hist[:, 2] + gains.lam * ctx.e**2 * jnp.sign(ctx.e)
+    return a_bar, c * st.head[:, 2], (ctx.F if options.model_friction else jnp.zeros_like(ctx.F))
 
 
 def _fractional_controller(name, use_fpid, use_nfsmc):
@@ -259,11 +281,11 @@ def _fractional_controller(name, use_fpid, use_nfsmc):
             ub, ke = _fpid_affine(st, gains, hist)
             u_bar, K_e = u_bar + ub, K_e + ke
         s = _surface(st, gains, ctx, options, hist_surf)
-        if use_nfsmc:
-            ub, ke = _nfsmc_affine(st, gains, ctx, options, hist)
-            u_bar = u_bar + ub + gains.ks * switch(s, options)
-            K_e = K_e + ke
-        return AffineLaw(u_bar, K_e, jnp.zeros_like(K_e)), s
+        if not use_nfsmc:
+            return AffineLaw(u_bar, K_e, jnp.zeros_like(K_e)), s
+        a_bar, A_e, F = _nfsmc_accel(st, gains, ctx, options, hist)
+        u_bar = u_bar + F + gains.ks * switch(s, options)  # eq (22)
+        return AffineLaw(u_bar, K_e, jnp.zeros_like(K_e), a_bar, A_e, jnp.zeros_like(A_e)), s
 
     def update(st, gains, e, h, options):
         return fractional_update(st, e, h)
@@ -307,8 +329,9 @@ def _computed_torque():
         return IntegralState(jnp.zeros(N_JOINTS, e0.dtype))
 
     def law(st, gains, ctx, options, h):
-        u_bar = ctx.M @ ctx.rdd + ctx.b + (ctx.F if options.model_friction else 0.0)
-        return AffineLaw(u_bar, ctx.M * gains.kp[None, :], ctx.M * gains.kd[None, :]), jnp.zeros_like(ctx.e)
+        u_bar = ctx.F if options.model_friction else jnp.zeros_like(ctx.F)
+        Z = jnp.zeros((N_JOINTS, N_JOINTS), ctx.e.dtype)
+        return AffineLaw(u_bar, Z, Z, ctx.rdd, gains.kp, gains.kd), jnp.zeros_like(ctx.e)
 
     def update(st, gains, e, h, options):
         return st
@@ -324,8 +347,9 @@ def _classical_smc():
 
     def law(st, gains, ctx, options, h):
         s = ctx.ed + gains.lam * ctx.e
-        u_bar = ctx.M @ ctx.rdd + ctx.b + (ctx.F if options.model_friction else 0.0) + gains.ks * switch(s, options)
-        return AffineLaw(u_bar, jnp.zeros_like(ctx.M), ctx.M * gains.lam[None, :]), s
+        u_bar = (ctx.F if options.model_friction else jnp.zeros_like(ctx.F)) + gains.ks * switch(s, options)
+        Z = jnp.zeros((N_JOINTS, N_JOINTS), ctx.e.dtype)
+        return AffineLaw(u_bar, Z, Z, ctx.rdd, jnp.zeros_like(ctx.e), gains.lam), s
 
     def update(st, gains, e, h, options):
         return st

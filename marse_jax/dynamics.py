@@ -229,9 +229,32 @@ def _g(params):
     return tuple(params.gravity[k] for k in range(3))
 
 
-def inverse_dynamics(params: ArmParams, q, qd, qdd):
-    """tau = M(q) qdd + C(q, qd) qd + G(q) of eq (2), without friction or disturbance."""
+def _inverse_dynamics(params: ArmParams, q, qd, qdd):
     return jnp.stack(_newton_euler(_links(params, q), _split(qd), _split(qdd), _g(params)))
+
+
+@jax.custom_vjp
+def inverse_dynamics(params: ArmParams, q, qd, qdd):
+    """tau = M(q) qdd + C(q, qd) qd + G(q) of eq (2), without friction or disturbance.
+
+    Reverse mode saves only the inputs and takes the VJP of the recursion in the backward pass
+    (see _id_bwd)."""
+    return _inverse_dynamics(params, q, qd, qdd)
+
+
+def _id_fwd(params, q, qd, qdd):
+    return _inverse_dynamics(params, q, qd, qdd), (params, q, qd, qdd)
+
+
+def _id_bwd(res, g):
+    # The VJP taken here, as one unit, is what keeps reverse mode fast: left to autodiff inside a
+    # rollout's scan (plain or under jax.checkpoint) the same recursion cost 5-8 ms per control step
+    # on CPU instead of ~0.2 ms (measured, issue 5 note); the slow part was the cotangent of qd.
+    _, vjp = jax.vjp(_inverse_dynamics, *res)
+    return vjp(g)
+
+
+inverse_dynamics.defvjp(_id_fwd, _id_bwd)
 
 
 def bias_forces(params: ArmParams, q, qd):
@@ -249,8 +272,9 @@ def mass_matrix(params: ArmParams, q):
     return _stack_matrix(_mass_matrix_entries(_links(params, q)))
 
 
+@jax.checkpoint  # see inverse_dynamics
 def dynamics_terms(params: ArmParams, q, qd):
-    """(M(q), C(q, qd) qd + G(q)) in one pass over the links (what a controller step needs)."""
+    """(M(q), C(q, qd) qd + G(q)) in one pass over the links."""
     links = _links(params, q)
     M = _mass_matrix_entries(links)
     b = _newton_euler(links, _split(qd), None, _g(params))
@@ -286,7 +310,7 @@ def _fd_fwd(params, q, qd, tau):
 def _fd_bwd(res, g):
     params, q, qd, qdd, M = res
     lam = jnp.stack(_cholesky_solve(M, [g[i] for i in range(N_JOINTS)]))
-    _, vjp = jax.vjp(lambda p_, q_, v_: inverse_dynamics(p_, q_, v_, qdd), params, q, qd)
+    _, vjp = jax.vjp(lambda p_, q_, v_: _inverse_dynamics(p_, q_, v_, qdd), params, q, qd)
     p_bar, q_bar, qd_bar = vjp(-lam)
     return p_bar, q_bar, qd_bar, lam
 

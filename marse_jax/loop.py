@@ -21,6 +21,7 @@ rollout as diverged (time and joint recorded); the state is then frozen, so outp
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -31,6 +32,7 @@ from .controllers import ControlOptions, Controller, Gains, LawContext
 from .params import N_JOINTS, ArmParams
 
 MODES = ("continuous", "sampled")
+BACKENDS = ("native", "mjx")
 
 
 class Trajectory(NamedTuple):
@@ -106,9 +108,8 @@ def _bad(q, qd, cfg: LoopConfig):
 
 
 def _context(nominal: ArmParams, q, qd, r, rd, rdd):
-    M, b = dynamics.dynamics_terms(nominal, q, qd)
     F = plant.joint_friction(nominal, qd)
-    return LawContext(r=r, rd=rd, rdd=rdd, e=r - q, ed=rd - qd, M=M, b=b, F=F)
+    return LawContext(r=r, rd=rd, rdd=rdd, e=r - q, ed=rd - qd, F=F)
 
 
 def rollout(
@@ -124,10 +125,24 @@ def rollout(
     options: ControlOptions = ControlOptions(),
     q0=None,
     qd0=None,
+    backend: str = "native",
+    mjx_model=None,
 ) -> Trajectory:
     """Roll the closed loop out for ``duration`` s. Pure and jit-able with ``controller``,
-    ``reference``, ``duration``, ``cfg`` and ``options`` static; differentiable in the rest."""
+    ``reference``, ``duration``, ``cfg``, ``options`` and ``backend`` static; differentiable in the rest.
+
+    ``backend="mjx"``: the plant's rigid-body dynamics come from MuJoCo MJX instead of our
+    Newton-Euler code (mjx.step per substep in the sampled mode, M and the bias forces from
+    mjx.forward in the continuous mode; see :mod:`marse_jax.mjx_plant`). ``mjx_model`` defaults to
+    the model of ``to_mjcf(plant_params)`` at the substep and integrator of ``cfg``; friction,
+    saturation, backlash and disturbance still come from ``plant_params``."""
     cfg.validate()
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")
+    if backend == "mjx" and mjx_model is None:
+        from .mjx_plant import mjx_model as _build
+
+        mjx_model = _build(plant_params, cfg.h / cfg.substeps if cfg.mode == "sampled" else cfg.h, cfg.integrator)
     options.validate()
     dt = plant_params.mass.dtype
     h = cfg.h
@@ -149,7 +164,7 @@ def rollout(
 
     def body(carry, k):
         q, v, y, st, div, t_div, j_div = carry
-        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st)
+        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model)
         bad, joint = _bad(q1, v1, cfg)
         new_div = bad & ~div
         t_now = out[0]
@@ -171,7 +186,7 @@ def rollout(
         nb = -(-n // B)
         ks = jnp.arange(nb * B).reshape(nb, B)
 
-        @jax.checkpoint
+        @functools.partial(jax.checkpoint, prevent_cse=False)
         def block(carry, kb):
             return jax.lax.scan(body, carry, kb)
 
@@ -191,7 +206,7 @@ def _flags_until(outs, n, cfg, t_div, j_div, div):
     return div & keep, jnp.where(keep, t_div, jnp.inf), jnp.where(keep, j_div, -1)
 
 
-def _continuous_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st):
+def _continuous_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model=None):
     h = cfg.h
     dt = q.dtype
     t1 = (k + 1).astype(dt) * h
@@ -199,7 +214,14 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, key, c
     r0, rd0, rdd0 = reference(k.astype(dt) * h)
     ctx = _context(nominal, q, v, r1, rd1, rdd1)._replace(e=r0 - q, ed=rd0 - v)
     law, s = controller.law(st, gains, ctx, options, h)
-    Mp, bp = dynamics.dynamics_terms(plant_params, q, v)
+    if law.a_bar is not None:  # the model part, multiplied out (the implicit step needs K_e as a matrix)
+        law = law.resolve(*dynamics.dynamics_terms(nominal, q, v))
+    if mjx_model is None:
+        Mp, bp = dynamics.dynamics_terms(plant_params, q, v)
+    else:
+        from . import mjx_plant
+
+        Mp, bp = mjx_plant.terms(mjx_model, q, v)
     Fp = plant.joint_friction(plant_params, v, cfg.friction_smooth)
     E = _disturbance(key, k, cfg, dt)
     A = Mp / h + h * law.K_e + law.K_ed
@@ -212,7 +234,7 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, key, c
     return (q1, v1, q1, st1), (t1, q1, v1, r1, e1, u, s)
 
 
-def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st):
+def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model=None):
     T = cfg.h
     dt = q.dtype
     tk = k.astype(dt) * T
@@ -220,12 +242,18 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg,
     y = plant.backlash(y, q, plant_params.backlash)  # the encoder reading
     ctx = _context(nominal, y, v, r, rd, rdd)
     law, s = controller.law(st, gains, ctx, options, T)
-    u = plant.saturate(law.at(ctx.e, ctx.ed), plant_params.torque_limit)
+    # The model part M a + b in one Newton-Euler pass of the nominal model at the measured state.
+    u = plant.saturate(law.at(ctx.e, ctx.ed, lambda a: dynamics.inverse_dynamics(nominal, y, v, a)), plant_params.torque_limit)
     st1 = controller.update(st, gains, ctx.e, T, options)
     E = _disturbance(key, k, cfg, dt)
     hp = T / cfg.substeps
 
     def sub(c, _):
+        if mjx_model is not None:
+            from . import mjx_plant
+
+            q_, v_ = c
+            return mjx_plant.step(mjx_model, q_, v_, u - plant.joint_friction(plant_params, v_, cfg.friction_smooth) - E), None
         return plant.step(plant_params, *c, u, hp, method=cfg.integrator, external=E, friction_smooth=cfg.friction_smooth), None
 
     (q1, v1), _ = jax.lax.scan(sub, (q, v), None, length=cfg.substeps)

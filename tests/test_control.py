@@ -45,9 +45,12 @@ def test_fractional_laws_match_hand_computation(name, eq8):
     mujoco.mj_fullM(m, d, M)
     b = d.qfrc_bias.copy()
     F = np.asarray(p.friction_viscous) * qd + np.asarray(p.friction_coulomb) * np.sign(qd)
-    ctx = C.LawContext(*(jnp.asarray(x) for x in (r, rd, rdd, e_k, ed_k, M, b, F)))
+    ctx = C.LawContext(*(jnp.asarray(x) for x in (r, rd, rdd, e_k, ed_k, F)))
     law, s = ctrl.law(st, gains, ctx, opts, h)
-    u = np.asarray(law.at(jnp.asarray(e_k), jnp.asarray(ed_k)))
+    u = np.asarray(law.resolve(jnp.asarray(M), jnp.asarray(b)).at(jnp.asarray(e_k), jnp.asarray(ed_k)))
+    # The sampled loop's path: the model part through one inverse-dynamics pass of our model.
+    u_id = law.at(jnp.asarray(e_k), jnp.asarray(ed_k), lambda a: mj.dynamics.inverse_dynamics(p, jnp.asarray(q), jnp.asarray(qd), a))
+    np.testing.assert_allclose(u_id, u, rtol=1e-9, atol=1e-9 * np.abs(u).max())
 
     g = {f: np.asarray(getattr(gains, f)) for f in C.GAIN_FIELDS}
     series = np.vstack([past, e_k])[::-1]  # newest first
@@ -72,7 +75,7 @@ def test_baseline_laws_match_hand_computation():
     r, rd, rdd = rng.normal(0, 0.5, 7), rng.normal(0, 0.5, 7), rng.normal(0, 0.5, 7)
     M, b = mj.dynamics.dynamics_terms(p, jnp.asarray(q), jnp.asarray(qd))
     F = mj.joint_friction(p, jnp.asarray(qd))
-    ctx = C.LawContext(*(jnp.asarray(x) for x in (r, rd, rdd, r - q, rd - qd, M, b, F)))
+    ctx = C.LawContext(*(jnp.asarray(x) for x in (r, rd, rdd, r - q, rd - qd, F)))
     e, ed = r - q, rd - qd
     M, b, F = np.asarray(M), np.asarray(b), np.asarray(F)
     expect = {
@@ -86,7 +89,7 @@ def test_baseline_laws_match_hand_computation():
         for _ in range(3):
             st = ctrl.update(st, gains, jnp.full(7, 20.0), 1e-3, C.ControlOptions())
         law, _ = ctrl.law(st, gains, ctx, C.ControlOptions(), 1e-3)
-        np.testing.assert_allclose(law.at(jnp.asarray(e), jnp.asarray(ed)), ref, rtol=1e-10, err_msg=name)
+        np.testing.assert_allclose(law.resolve(jnp.asarray(M), jnp.asarray(b)).at(jnp.asarray(e), jnp.asarray(ed)), ref, rtol=1e-10, err_msg=name)
 
 
 def _run(ctrl_name, gains, ref, duration, cfg, options=C.ControlOptions(), plant=None, q0=None, qd0=None, key=None):

@@ -37,7 +37,7 @@ DEFAULTS = {
     "train": {
         "init": "configs/tune_init.toml", "steps": 40, "seeds": 4, "eval_seeds": 16, "learning_rate": 0.05,
         "clip_norm": 1.0, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
-        "tune": list(GAIN_KEYS), "checkpoint_every": 50, "seed": 0,
+        "tune": list(GAIN_KEYS), "checkpoint_every": 0, "seed": 0,
     },
 }
 

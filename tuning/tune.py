@@ -33,6 +33,7 @@ def _parse(argv):
     ap.add_argument("--duration", type=float, help="override scenario.duration (s)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt.npz")
     ap.add_argument("--no-report", action="store_true", help="skip the held-out evaluation (tests)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the CMA-ES baseline at equal rollout budget")
     return ap.parse_args(argv)
 
 
@@ -58,19 +59,23 @@ def load_config(args):
 
 
 class Tuner:
-    """The optimisation state and its step, as pure functions compiled once."""
+    """The optimisation state and its step, as pure functions compiled once.
 
-    def __init__(self, cfg, init_table):
+    ``value_and_grad(theta, key, phi) -> ((loss, (costs, n_diverged)), grad)`` defaults to the
+    gradient of the scenario's batch loss (tuning/loss.py); another one (a toy plant in the tests)
+    runs through the same optimiser, schedule, annealing and step rejection."""
+
+    def __init__(self, cfg, init_table, value_and_grad=None):
         import jax
         import jax.numpy as jnp
         import optax
 
         import marse_jax as mj
+        from marse_jax.sharding import shard_batch
         from tuning import loss as L
 
         self.cfg, self.jax, self.jnp, self.L = cfg, jax, jnp, L
         t = cfg["train"]
-        self.sc = L.make_scenario(cfg)
         self.base = mj.make_gains(**init_table)
         mj.validate_gains(self.base)
         self.theta0 = L.to_theta(self.base, t["tune"], t["per_joint"])
@@ -78,13 +83,21 @@ class Tuner:
         schedule = optax.cosine_decay_schedule(t["learning_rate"], max(1, self.steps), alpha=0.1)
         self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), optax.scale_by_adam(), optax.scale_by_schedule(schedule), optax.scale(-1.0))
         self.key = jax.random.PRNGKey(t["seed"])
-        sc, base = self.sc, self.base
+        if value_and_grad is None:
+            self.sc = L.make_scenario(cfg)
+            sc, base = self.sc, self.base
 
-        def vg(theta, key, phi):
-            plants, keys, _ = L.draw(key, t["seeds"], sc)
-            return jax.value_and_grad(L.batch_loss, has_aux=True)(theta, base, plants, keys, phi, sc)
+            def value_and_grad(theta, key, phi):
+                plants, keys, _ = L.draw(key, t["seeds"], sc)
+                plants, keys = shard_batch((plants, keys))  # over the CPU cores or GPUs
+                return jax.value_and_grad(L.batch_loss, has_aux=True)(theta, base, plants, keys, phi, sc)
 
-        self._vg = jax.jit(vg)
+        self._vg = jax.jit(value_and_grad)
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        from marse_jax.sharding import batch_mesh
+
+        self._replicated = NamedSharding(batch_mesh(), PartitionSpec())
         self._update = jax.jit(lambda g, s, th: self.opt.update(g, s, th))
 
     def phi(self, step):
@@ -102,13 +115,16 @@ class Tuner:
         jax, jnp = self.jax, self.jnp
         k = state["step"]
         key = jax.random.fold_in(self.key, k)
-        (loss, (costs, ndiv)), grad = self._vg(state["theta"], key, self.jnp.asarray(self.phi(k)))
+        # One placement for theta at every step (replicated over the devices): the first theta and
+        # the optimiser's outputs would otherwise differ in sharding, and each change recompiles.
+        theta = jax.device_put(state["theta"], self._replicated)
+        (loss, (costs, ndiv)), grad = self._vg(theta, key, self.jnp.asarray(self.phi(k)))
         gnorm = float(optax.global_norm(grad))
         ok = bool(jnp.isfinite(loss)) and bool(jnp.isfinite(gnorm)) and int(ndiv) == 0
         rec = {"step": k, "loss": float(loss), "grad_norm": gnorm, "diverged": int(ndiv), "accepted": ok,
                "phi": self.phi(k)}
         if ok:
-            upd, opt = self._update(grad, state["opt"], state["theta"])
+            upd, opt = self._update(grad, state["opt"], theta)
             upd = jax.tree.map(lambda u: u * state["lr_scale"], upd)
             state = {**state, "theta": optax.apply_updates(state["theta"], upd), "opt": opt}
         else:
@@ -161,12 +177,14 @@ def load_checkpoint(path, tuner, fingerprint):
 # ---- evaluation and report ---------------------------------------------------------------------------
 
 
-def evaluate(cfg, gains, n_seeds, mode, log=print):
-    """Held-out metrics (seeds never used in training) of ``gains`` with the exact sign."""
+def make_evaluator(cfg, n_seeds, mode):
+    """A compiled function gains -> held-out metrics (seeds never used in training), exact sign.
+    Built once per mode; every candidate's gains go through the same compiled rollout."""
     import jax
     import numpy as np
 
     import marse_jax as mj
+    from marse_jax.sharding import shard_batch
     from tuning import loss as L
 
     sc = L.make_scenario(cfg, mode=mode)
@@ -174,22 +192,36 @@ def evaluate(cfg, gains, n_seeds, mode, log=print):
     key = jax.random.fold_in(jax.random.PRNGKey(cfg["train"]["seed"]), 10**6)  # training uses folds 0..steps-1
     plants, keys, _ = L.draw(key, n_seeds, sc)
 
-    def one(p, k):
-        cost, div, tr = L.rollout_cost(gains, p, k, sc, exact_sign=True)
-        return cost, div, mj.compute_metrics(tr)
+    plants, keys = jax.device_put((plants, keys))
 
-    costs, div, m = jax.jit(jax.vmap(one))(plants, keys)
-    div = np.asarray(div)
-    ok = ~div
-    res = {"mode": mode, "n": int(n_seeds), "diverged": int(div.sum())}
-    if ok.any():
-        res["cost_mean"] = float(np.asarray(costs)[ok].mean())
-        for name in ("rmse", "max_abs_error", "peak_torque", "chattering"):
-            res[name] = np.asarray(m[name])[ok].mean(axis=0).tolist()
-    return res
+    def batch(gains):
+        ps, ks = shard_batch((plants, keys))
+
+        def one(p, k):
+            cost, div, tr = L.rollout_cost(gains, p, k, sc, exact_sign=True)
+            return cost, div, mj.compute_metrics(tr), tr.diverged_time, tr.diverged_joint
+        return jax.vmap(one)(ps, ks)
+
+    run = jax.jit(batch)
+
+    def evaluate(gains):
+        costs, div, m, t_div, j_div = run(gains)
+        div = np.asarray(div)
+        ok = ~div
+        res = {"mode": mode, "n": int(n_seeds), "diverged": int(div.sum())}
+        if div.any():
+            first = int(np.argmin(np.asarray(t_div)))
+            res["first_divergence"] = {"time_s": float(np.asarray(t_div)[first]), "joint": int(np.asarray(j_div)[first]) + 1}
+        if ok.any():
+            res["cost_mean"] = float(np.asarray(costs)[ok].mean())
+            for name in ("rmse", "max_abs_error", "peak_torque", "chattering"):
+                res[name] = np.asarray(m[name])[ok].mean(axis=0).tolist()
+        return res
+
+    return evaluate
 
 
-def write_outputs(args, cfg, tuner, state, evals, wall):
+def write_outputs(args, cfg, tuner, state, evals, timing, baseline=None):
     import numpy as np
 
     from tuning.config import atomic_write, gain_file_text
@@ -201,8 +233,9 @@ def write_outputs(args, cfg, tuner, state, evals, wall):
     text = gain_file_text(cfg["scenario"]["controller"], table,
                           meta={"config": args.config, "steps": state["step"], "final_loss": hist[-1]["loss"] if hist else float("nan")},
                           comment=f"Written by marse-tune from {args.config}; see {os.path.basename(stem)}.report.md")
-    report = {"config": cfg, "history": hist, "wall_time_s": wall, "evaluation": evals}
-    md = report_markdown(cfg, hist, evals, wall, args)
+    report = {"config": cfg, "history": hist, "timing": timing, "wall_time_s": timing["wall_s"], "evaluation": evals,
+              "tuned_gains": table, "cma_es": baseline}
+    md = report_markdown(cfg, hist, evals, timing, args, baseline)
     png = loss_png(hist)
     atomic_write(args.out, text)
     atomic_write(stem + ".report.json", json.dumps(report, indent=1, default=float))
@@ -235,12 +268,18 @@ def loss_png(hist):
     return buf.getvalue()
 
 
-def report_markdown(cfg, hist, evals, wall, args):
+def report_markdown(cfg, hist, evals, timing, args, baseline=None):
     def fmt(v):
         return "[" + ", ".join(f"{x:.3g}" for x in v) + "]"
 
-    lines = [f"# marse-tune report: {args.out}", "", f"Config `{args.config}`; {len(hist)} steps "
-             f"({sum(not r['accepted'] for r in hist)} rejected), wall time {wall:.0f} s.", ""]
+    wall = timing["wall_s"]
+    t = cfg["train"]
+    lines = [f"# marse-tune report: {args.out}", "", f"Config `{args.config}`: {cfg['scenario']['controller']} on "
+             f"`{cfg['scenario']['reference']}`, {cfg['scenario']['duration']:g} s rollouts, {t['seeds']} rollouts per step "
+             f"(plant draw + noise seed each), {len(hist)} Adam steps ({sum(not r['accepted'] for r in hist)} rejected). "
+             f"Wall time {wall:.0f} s in all"
+             + (f" (first step, with the compile, {timing['first_step_s']:.0f} s; the other steps {timing['steps_s']:.0f} s)" if timing.get("first_step_s") else "")
+             + (f"; CMA-ES baseline {baseline['wall_time_s']:.0f} s" if baseline else "") + ".", ""]
     if hist:
         lines += [f"Training loss: {hist[0]['loss']:.4g} at step 0, {hist[-1]['loss']:.4g} at step {hist[-1]['step']}.", ""]
     lines += ["Held-out evaluation (noise seeds and plant draws never used in training; exact sign):", "",
@@ -251,6 +290,11 @@ def report_markdown(cfg, hist, evals, wall, args):
                 lines.append(f"| {name} | {mode} | {r['diverged']} / {r['n']} | {r['cost_mean']:.4g} | {fmt(r['rmse'])} | {fmt(r['peak_torque'])} |")
             else:
                 lines.append(f"| {name} | {mode} | {r['diverged']} / {r['n']} | all diverged | | |")
+    if baseline:
+        lines += ["", f"`cma-es`: {baseline['method']}, {baseline['rollouts']} rollouts -- the gradient run's budget "
+                  f"({len(hist)} steps x {t['seeds']} rollouts; each gradient rollout also runs a backward pass). "
+                  f"Its population cost went {baseline['history'][0]['mean_cost']:.4g} -> {baseline['history'][-1]['mean_cost']:.4g} "
+                  f"over {len(baseline['history'])} generations."]
     lines += ["", "The sampled mode is the scenario's (controller at "
               f"{cfg['scenario']['control_rate']:g} Hz, torque saturated and held, backlash, RK4 plant); the continuous mode "
               "drops saturation and backlash, which it cannot represent.", ""]
@@ -259,6 +303,9 @@ def report_markdown(cfg, hist, evals, wall, args):
 
 def main(argv=None):
     args = _parse(argv)
+    from marse_jax.sharding import use_all_cpu_cores
+
+    use_all_cpu_cores()  # before JAX starts: one host device per core, the batch is split over them
     from tuning.config import ConfigError
 
     try:
@@ -286,37 +333,58 @@ def main(argv=None):
     print(f"marse-tune: {cfg['scenario']['controller']} on {cfg['scenario']['reference']}, {cfg['scenario']['mode']} mode, "
           f"{cfg['scenario']['duration']:g} s rollouts, {cfg['train']['seeds']} seeds/step, {tuner.steps} steps"
           + (f", resuming at step {state['step']}" if args.resume else ""), flush=True)
-    t0 = time.perf_counter()
     done_at_start = state["step"]
+    timing = {"first_step_s": None, "steps_s": 0.0}  # the first step includes the compile
     while state["step"] < tuner.steps:
+        t0 = time.perf_counter()
         state, rec = tuner.step(state)
+        dt = time.perf_counter() - t0
         n_done = state["step"] - done_at_start
-        per = (time.perf_counter() - t0) / n_done
+        if n_done == 1:
+            timing["first_step_s"] = dt
+            per = dt
+        else:
+            timing["steps_s"] += dt
+            per = timing["steps_s"] / (n_done - 1)
         left = per * (tuner.steps - state["step"])
         print(f"step {rec['step']:4d}/{tuner.steps}  loss {rec['loss']:.5g}  |grad| {rec['grad_norm']:.3g}  phi {rec['phi']:.3g}"
-              f"{'' if rec['accepted'] else '  REJECTED (' + str(rec['diverged']) + ' diverged)'}  ~{left:.0f} s left"
-              + ("  (includes compile)" if n_done == 1 else ""), flush=True)
-        if state["step"] % 5 == 0 or state["step"] == tuner.steps:
-            save_checkpoint(ckpt, tuner, state, fingerprint)
+              f"{'' if rec['accepted'] else '  REJECTED (' + str(rec['diverged']) + ' diverged)'}  {dt:.1f} s"
+              + ("  (includes compile)" if n_done == 1 else f"  ~{left:.0f} s left"), flush=True)
+        save_checkpoint(ckpt, tuner, state, fingerprint)  # every step: a few kB, atomic
     gains = tuner.gains(state)
     final_table = {k: np.asarray(getattr(gains, k)) for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}
     if not all(np.isfinite(v).all() for v in final_table.values()):
         print("marse-tune: the tuned gains are not finite; nothing written", file=sys.stderr)
         raise SystemExit(1)
-    evals = {}
+    evals, baseline = {}, None
+    if not args.no_baseline and tuner.steps > 0:
+        from tuning.cmaes_baseline import run_cmaes
+
+        budget = tuner.steps * cfg["train"]["seeds"]
+        print(f"CMA-ES baseline on the same loss (exact sign), {budget} rollouts (= steps x seeds of the gradient run)", flush=True)
+        tb = time.perf_counter()
+        theta_cma, hist_cma = run_cmaes(tuner.sc, tuner.base, tuner.theta0, budget, seed=cfg["train"]["seed"])
+        g_cma = tuner.L.from_theta(theta_cma, tuner.base)
+        baseline = {"method": "CMA-ES (cmaes library), distribution mean after the last generation", "rollouts": budget,
+                    "wall_time_s": time.perf_counter() - tb, "history": hist_cma,
+                    "gains": {k: np.asarray(getattr(g_cma, k)).tolist() for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}}
     if not args.no_report:
         n_eval = cfg["train"]["eval_seeds"]
         _, paper = load_gain_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs", "paper.toml"))
         cands = {"tuned": gains, "initial": tuner.base, "paper": mj.make_gains(**paper)}
+        if baseline is not None:
+            cands["cma-es"] = g_cma
+        evaluators = {mode: make_evaluator(cfg, n_eval, mode) for mode in ("sampled", "continuous")}
         for name, g in cands.items():
             evals[name] = {}
-            for mode in ("sampled", "continuous"):
-                r = evaluate(cfg, g, n_eval, mode)
+            for mode, evaluate in evaluators.items():
+                r = evaluate(g)
                 evals[name][mode] = r
                 print(f"held-out {name:8s} {mode:10s}: diverged {r['diverged']}/{r['n']}"
                       + (f", mean cost {r['cost_mean']:.4g}, RMSE {np.array2string(np.array(r['rmse']), precision=4)}" if "rmse" in r else ""), flush=True)
     wall = time.perf_counter() - t_start
-    write_outputs(args, cfg, tuner, state, evals, wall)
+    timing["wall_s"] = wall
+    write_outputs(args, cfg, tuner, state, evals, timing, baseline)
     print(f"marse-tune: wrote {args.out} ({wall:.0f} s)", flush=True)
 
 

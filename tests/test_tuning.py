@@ -1,0 +1,200 @@
+"""The tuner: its gradient against finite differences, recovery of known-optimal gains on a toy
+plant (closed-form LQR), step rejection, and resumption giving the uninterrupted result."""
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import marse_jax as mj
+from tuning import config as C
+from tuning import loss as L
+from tuning import tune as T
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ---- the gradient of the tuning loss against central finite differences ---------------------------
+
+
+def test_loss_gradient_matches_central_differences():
+    """Every tuned parameter (7 gains x 7 joints), float64, 30 ms sampled-data rollouts at 1 kHz with
+    the tanh boundary layer, noise on, two plant draws. The plant's own non-smooth parts (Coulomb
+    sign, backlash play, saturation) are made smooth or removed here: a finite difference across a
+    kink is not a reference for anything."""
+    cfg = C.validate_tuning({"scenario": {"duration": 0.03}, "train": {"seeds": 2}})
+    sc = L.make_scenario(cfg)
+    robot = sc.robot._replace(backlash=jnp.zeros(7), torque_limit=jnp.full(7, jnp.inf))
+    sc = sc._replace(robot=robot, loop=sc.loop._replace(friction_smooth=0.05))
+    _, table = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))
+    base = mj.make_gains(**table)
+    theta = L.to_theta(base, cfg["train"]["tune"], per_joint=True)
+    plants, keys, _ = L.draw(jax.random.PRNGKey(3), 2, sc)
+    phi = jnp.asarray(0.2)
+
+    def f(th):
+        return L.batch_loss(th, base, plants, keys, phi, sc)[0]
+
+    grad = jax.jit(jax.grad(f))(theta)
+    vec, unflatten = _flatten(theta)
+    eps = 1e-5
+    E = np.eye(vec.size) * eps
+    fv = jax.jit(jax.vmap(lambda v: f(unflatten(v))))
+    fd = (np.asarray(fv(jnp.asarray(vec + E))) - np.asarray(fv(jnp.asarray(vec - E)))) / (2 * eps)
+    fd = unflatten(jnp.asarray(fd))
+    for k in theta:
+        g, r = np.asarray(grad[k]), np.asarray(fd[k])
+        assert np.linalg.norm(r) > 0, k
+        rel = np.linalg.norm(g - r) / np.linalg.norm(r)
+        assert rel <= 1e-5, f"{k}: relative error {rel:.2e}\n{g}\n{r}"
+
+
+def _flatten(theta):
+    names = sorted(theta)
+    vec = np.concatenate([np.ravel(np.asarray(theta[k])) for k in names])
+
+    def unflatten(v):
+        return {k: v[7 * i:7 * (i + 1)] for i, k in enumerate(names)}
+
+    return vec, unflatten
+
+
+# ---- a toy plant whose optimal gains are known in closed form ------------------------------------
+
+R_WEIGHT = 0.01
+
+
+def _lqr_toy(base):
+    """Double integrator x'' = u under u = -kp x - kd x', cost J = int_0^15 (x^2 + r u^2) dt summed
+    over x0 = (1, 0) and (0, 1) (= trace P(K)). The LQR gain minimises it over every linear
+    state feedback: kp = 1/sqrt(r), kd = sqrt(2 kp) (algebraic Riccati equation of the double
+    integrator with Q = diag(1, 0), R = r). RK4 at 10 ms; the closed loop settles in ~2 s."""
+
+    def cost(theta):
+        g = L.from_theta(theta, base)
+        kp, kd = g.kp[0], g.kd[0]
+        A = jnp.array([[0.0, 1.0], [-kp, -kd]])
+
+        def f(z):
+            u = -(kp * z[0] + kd * z[1])
+            return jnp.concatenate([A @ z[:2], jnp.stack([z[0] ** 2 + R_WEIGHT * u**2])])
+
+        def body(z, _):
+            h = 0.01
+            k1 = f(z)
+            k2 = f(z + h / 2 * k1)
+            k3 = f(z + h / 2 * k2)
+            k4 = f(z + h * k3)
+            return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
+
+        J = 0.0
+        for x0 in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0]):
+            z, _ = jax.lax.scan(body, jnp.array(x0), None, length=1500)
+            J = J + z[2]
+        return J
+
+    def value_and_grad(theta, key, phi):
+        v, g = jax.value_and_grad(cost)(theta)
+        return (v, (v[None], jnp.array(0))), g
+
+    return value_and_grad
+
+
+TOY_INIT = dict(kp=2.0, ki=0.0, kd=1.0, mu=0.5, alpha=0.0, lam=0.0, ks=0.0)
+
+
+def _toy_tuner(steps=150, vg=None):
+    cfg = C.validate_tuning({"train": {"steps": steps, "learning_rate": 0.1, "tune": ["kp", "kd"], "per_joint": False}})
+    base = mj.make_gains(**TOY_INIT)
+    return T.Tuner(cfg, TOY_INIT, value_and_grad=vg or _lqr_toy(base))
+
+
+def _run(tuner, state, until):
+    while state["step"] < until:
+        state, _ = tuner.step(state)
+    return state
+
+
+def test_tuner_recovers_lqr_gains_on_a_toy_plant():
+    tuner = _toy_tuner()
+    state = _run(tuner, tuner.init_state(), tuner.steps)
+    g = tuner.gains(state)
+    kp_star = 1 / np.sqrt(R_WEIGHT)
+    kd_star = np.sqrt(2 * kp_star)
+    np.testing.assert_allclose(float(g.kp[0]), kp_star, rtol=0.01)
+    np.testing.assert_allclose(float(g.kd[0]), kd_star, rtol=0.01)
+    h = state["history"]
+    assert h[-1]["loss"] < 0.5 * h[0]["loss"]
+    # Untuned gains stay where they were.
+    np.testing.assert_array_equal(np.asarray(g.ki), 0.0)
+
+
+def test_a_step_with_nan_or_divergence_is_rejected_not_applied():
+    base = mj.make_gains(**TOY_INIT)
+    good = _lqr_toy(base)
+    calls = {"n": 0}
+
+    def flaky(theta, key, phi):
+        (v, aux), g = good(theta, key, phi)
+        bad_step = (jnp.abs(phi - tuner.phi(2)) < 1e-12)  # step 2: NaN gradient
+        div_step = (jnp.abs(phi - tuner.phi(4)) < 1e-12)  # step 4: a diverged rollout
+        g = jax.tree.map(lambda x: jnp.where(bad_step, jnp.nan, x), g)
+        return (v, (aux[0], jnp.where(div_step, 1, 0))), g
+
+    tuner = _toy_tuner(steps=6, vg=flaky)
+    state = tuner.init_state()
+    thetas = []
+    for _ in range(6):
+        state, rec = tuner.step(state)
+        thetas.append(jax.tree.map(np.asarray, state["theta"]))
+    acc = [r["accepted"] for r in state["history"]]
+    assert acc == [True, True, False, True, False, True]
+    for k in thetas[1]:
+        np.testing.assert_array_equal(thetas[2][k], thetas[1][k])  # rejected: unchanged
+        np.testing.assert_array_equal(thetas[4][k], thetas[3][k])
+        assert np.all(np.isfinite(thetas[5][k]))
+    assert state["lr_scale"] == 0.25
+
+
+def test_resumed_run_equals_uninterrupted_run(tmp_path):
+    full = _toy_tuner(steps=12)
+    s_full = _run(full, full.init_state(), 12)
+    first = _toy_tuner(steps=12)
+    s_half = _run(first, first.init_state(), 5)
+    ck = str(tmp_path / "g.toml.ckpt.npz")
+    T.save_checkpoint(ck, first, s_half, "fp")
+    second = _toy_tuner(steps=12)  # a new process would build a new tuner
+    s_res = _run(second, T.load_checkpoint(ck, second, "fp"), 12)
+    for k in s_full["theta"]:
+        np.testing.assert_array_equal(np.asarray(s_res["theta"][k]), np.asarray(s_full["theta"][k]))
+    assert [r["loss"] for r in s_res["history"]] == [r["loss"] for r in s_full["history"]]
+    with pytest.raises(C.ConfigError, match="another config"):
+        T.load_checkpoint(ck, second, "other")
+
+
+def test_cli_interrupted_and_resumed_writes_the_uninterrupted_gains(tmp_path, monkeypatch):
+    """marse-tune itself: killed after step 2 of 4, then --resume, gives the same gain file as a
+    run that was never interrupted (PID on 20 ms rollouts, to keep the compile short)."""
+    init = tmp_path / "init.toml"
+    init.write_text('controller = "PID"\n[gains]\nkp = 20.0\nki = 2.0\nkd = 1.0\nmu = 1.0\nalpha = 0.0\nlam = 0.0\nks = 0.0\n')
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(f'[scenario]\ncontroller = "PID"\nduration = 0.02\n[train]\ninit = "{init}"\nsteps = 4\nseeds = 2\n'
+                   'tune = ["kp", "kd"]\n')
+    a, b = tmp_path / "a" / "g.toml", tmp_path / "b" / "g.toml"
+    T.main(["--config", str(cfg), "--out", str(a), "--no-report", "--no-baseline"])
+
+    real_step = T.Tuner.step
+
+    def dying_step(self, state):
+        if state["step"] == 2:
+            raise KeyboardInterrupt
+        return real_step(self, state)
+
+    monkeypatch.setattr(T.Tuner, "step", dying_step)
+    with pytest.raises(KeyboardInterrupt):
+        T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline"])
+    assert not b.exists()  # only the checkpoint, no half-written gain file
+    monkeypatch.setattr(T.Tuner, "step", real_step)
+    T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline", "--resume"])
+    assert a.read_text() == b.read_text()
