@@ -92,13 +92,14 @@ def _check_continuous_plant(plant_params: ArmParams):
         )
 
 
-def _disturbance(key, k, cfg: LoopConfig, dtype):
+def _disturbance(key, k, cfg: LoopConfig, dtype, scale=1.0):
     if cfg.disturbance_sigma == 0 or key is None:
         return jnp.zeros(N_JOINTS, dtype)
     kk = jax.random.fold_in(key, k)
+    sigma = cfg.disturbance_sigma * scale
     if cfg.disturbance_shared:
-        return jnp.full(N_JOINTS, cfg.disturbance_sigma * jax.random.normal(kk, (), dtype))
-    return cfg.disturbance_sigma * jax.random.normal(kk, (N_JOINTS,), dtype)
+        return jnp.full(N_JOINTS, sigma * jax.random.normal(kk, (), dtype))
+    return sigma * jax.random.normal(kk, (N_JOINTS,), dtype)
 
 
 def _bad(q, qd, cfg: LoopConfig):
@@ -127,6 +128,7 @@ def rollout(
     qd0=None,
     backend: str = "native",
     mjx_model=None,
+    disturbance_scale=1.0,
 ) -> Trajectory:
     """Roll the closed loop out for ``duration`` s. Pure and jit-able with ``controller``,
     ``reference``, ``duration``, ``cfg``, ``options`` and ``backend`` static; differentiable in the rest.
@@ -135,7 +137,10 @@ def rollout(
     Newton-Euler code (mjx.step per substep in the sampled mode, M and the bias forces from
     mjx.forward in the continuous mode; see :mod:`marse_jax.mjx_plant`). ``mjx_model`` defaults to
     the model of ``to_mjcf(plant_params)`` at the substep and integrator of ``cfg``; friction,
-    saturation, backlash and disturbance still come from ``plant_params``."""
+    saturation, backlash and disturbance still come from ``plant_params``.
+
+    ``disturbance_scale`` (traced, default 1) multiplies ``cfg.disturbance_sigma``: a per-rollout
+    disturbance level for Monte-Carlo draws."""
     cfg.validate()
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")
@@ -164,7 +169,7 @@ def rollout(
 
     def body(carry, k):
         q, v, y, st, div, t_div, j_div = carry
-        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model)
+        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale)
         bad, joint = _bad(q1, v1, cfg)
         new_div = bad & ~div
         t_now = out[0]
@@ -206,7 +211,7 @@ def _flags_until(outs, n, cfg, t_div, j_div, div):
     return div & keep, jnp.where(keep, t_div, jnp.inf), jnp.where(keep, j_div, -1)
 
 
-def _continuous_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model=None):
+def _continuous_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0):
     h = cfg.h
     dt = q.dtype
     t1 = (k + 1).astype(dt) * h
@@ -223,7 +228,7 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, key, c
 
         Mp, bp = mjx_plant.terms(mjx_model, q, v)
     Fp = plant.joint_friction(plant_params, v, cfg.friction_smooth)
-    E = _disturbance(key, k, cfg, dt)
+    E = _disturbance(key, k, cfg, dt, dscale)
     A = Mp / h + h * law.K_e + law.K_ed
     rhs = Mp @ v / h + law.u_bar + law.K_e @ (r1 - q) + law.K_ed @ rd1 - bp - Fp - E
     v1 = jnp.linalg.solve(A, rhs)
@@ -234,7 +239,7 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, key, c
     return (q1, v1, q1, st1), (t1, q1, v1, r1, e1, u, s)
 
 
-def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model=None):
+def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0):
     T = cfg.h
     dt = q.dtype
     tk = k.astype(dt) * T
@@ -245,7 +250,7 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg,
     # The model part M a + b in one Newton-Euler pass of the nominal model at the measured state.
     u = plant.saturate(law.at(ctx.e, ctx.ed, lambda a: dynamics.inverse_dynamics(nominal, y, v, a)), plant_params.torque_limit)
     st1 = controller.update(st, gains, ctx.e, T, options)
-    E = _disturbance(key, k, cfg, dt)
+    E = _disturbance(key, k, cfg, dt, dscale)
     hp = T / cfg.substeps
 
     def sub(c, _):

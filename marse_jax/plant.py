@@ -59,7 +59,10 @@ def backlash(y_prev, x, width):
     ``width = 0`` gives y = x. Stateful: carry y in the loop.
     """
     half = 0.5 * width
-    return jnp.clip(y_prev, x - half, x + half)
+    # width = 0 is taken apart: clip(y, x, x) ties both bounds, and JAX splits a tie's derivative
+    # between the arguments (d y_k / d x_k = 0.75 instead of 1), which the FD test of the tuning
+    # gradient caught.
+    return jnp.where(width > 0, jnp.clip(y_prev, x - half, x + half), x)
 
 
 def disturbance(key, shape=(7,), sigma=0.5, dtype=jnp.float64):

@@ -57,6 +57,7 @@ def test_sampled_loop_agrees_on_both_backends_with_euler_substeps():
     np.testing.assert_allclose(b.u, a.u, atol=1e-6, rtol=0)
 
 
+@pytest.mark.slow  # ~170 s on 2 cores, nearly all of it compiling the reverse pass through mjx.step
 def test_gradient_through_mjx_matches_native():
     """d(tracking cost)/d(gains) through mjx.step (reverse mode) against the native plant's, 100
     sampled steps, RK4 substeps (MJX holds friction over the substep, so the plant here has no
@@ -66,9 +67,10 @@ def test_gradient_through_mjx_matches_native():
     ctrl = C.get_controller("NCFPIDSMC")
     gains = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
     opts = C.ControlOptions(sign="tanh", phi=0.1, memory_s=0.05)
+    ref = RF.hand_to_mouth()
 
     def cost(g, backend):
-        tr = R.rollout(plant, plant, ctrl, g, RF.hand_to_mouth(), 0.1, cfg=cfg, options=opts, backend=backend)
+        tr = R.rollout(plant, plant, ctrl, g, ref, 0.1, cfg=cfg, options=opts, backend=backend)
         return jnp.mean(jnp.sum(tr.e**2, axis=1))
 
     ga = jax.jit(jax.grad(lambda g: cost(g, "native")))(gains)

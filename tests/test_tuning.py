@@ -38,11 +38,17 @@ def test_loss_gradient_matches_central_differences():
 
     grad = jax.jit(jax.grad(f))(theta)
     vec, unflatten = _flatten(theta)
-    eps = 1e-5
-    E = np.eye(vec.size) * eps
     fv = jax.jit(jax.vmap(lambda v: f(unflatten(v))))
-    fd = (np.asarray(fv(jnp.asarray(vec + E))) - np.asarray(fv(jnp.asarray(vec - E)))) / (2 * eps)
-    fd = unflatten(jnp.asarray(fd))
+
+    def central(eps):
+        E = np.eye(vec.size) * eps
+        return (np.asarray(fv(jnp.asarray(vec + E))) - np.asarray(fv(jnp.asarray(vec - E)))) / (2 * eps)
+
+    # Step choice: the loss carries rounding noise of ~1e-12 relative through 30 closed-loop steps,
+    # so a central difference's error grows as 1/eps below eps ~ 1e-3 (measured: 2e-6, 1.6e-5,
+    # 1.2e-4, 1.5e-3 relative at eps = 1e-3 ... 1e-6 for the K_i block). Richardson extrapolation
+    # of eps = 2e-3 and 1e-3 removes the O(eps^2) truncation term at a step where rounding is small.
+    fd = unflatten(jnp.asarray((4 * central(1e-3) - central(2e-3)) / 3))
     for k in theta:
         g, r = np.asarray(grad[k]), np.asarray(fd[k])
         assert np.linalg.norm(r) > 0, k

@@ -1,0 +1,377 @@
+"""`marse-mc`: Monte-Carlo robustness of a gain set over draws of the person, the plant and the noise.
+
+    marse-mc --gains FILE.toml [--controller NAME] [--seeds N] [--duration S] [--mode sampled|continuous]
+             [--backend native|mjx] [--chunk C] [--dtype float64|float32] [--out DIR]
+
+Each draw i (from ``fold_in(PRNGKey(seed), i)``, so a draw does not depend on chunking or sharding):
+  * body mass of the person, uniform in --body-mass (anthropometric arm on the links, Winter);
+  * friction scale of the plant, uniform in --friction-scale;
+  * disturbance level: sigma of eq (38)'s E(t), uniform in --sigma;
+  * nominal-model error: the controller's model carries a --nominal-mass person, with every mass
+    and inertia scaled by (1 + err), err uniform in [-model_error, model_error];
+  * the noise seed of E(t).
+The draws run as vmapped rollouts, C per device per chunk, sharded over every local device (the
+CPU's cores, forced as host devices, or every GPU of the host), with a progress line. Outputs in
+DIR: summary.json (statistics over the draws that did not diverge, the divergence count, rate
+against disturbance level, the worst draws), draws.npz (every draw and its metrics), and plots:
+rmse.png (distribution per joint), worst.png (trajectories of the worst draws),
+divergence.png (divergence rate against disturbance level).
+
+Multi-host: start every host with ``jax.distributed.initialize()`` (coordinator address,
+process count and id from the environment or arguments, see JAX's docs) before the run; the mesh
+of :mod:`marse_jax.sharding` then spans ``jax.devices()`` of all hosts and each host feeds its
+addressable shard. This is documented, not tested here (no multi-host machine).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from typing import NamedTuple
+
+METRICS = ("rmse", "max_abs_error", "peak_torque", "rms_torque", "chattering")
+
+
+class Draws(NamedTuple):
+    body_mass: object  # (n,) kg
+    friction_scale: object  # (n,)
+    sigma: object  # (n,) N m, disturbance level
+    model_error: object  # (n,) relative error of the nominal masses and inertias
+    key: object  # (n, 2) noise keys
+
+
+def sample_draws(seed: int, index, ranges: dict, dtype):
+    """Draws for the integer indices ``index`` (each from fold_in(PRNGKey(seed), i))."""
+    import jax
+    import jax.numpy as jnp
+
+    def one(i):
+        k = jax.random.fold_in(jax.random.PRNGKey(seed), i)
+        kb, kf, ks, km, kn = jax.random.split(k, 5)
+        u = lambda kk, lo_hi: jax.random.uniform(kk, (), dtype, lo_hi[0], lo_hi[1])
+        me = ranges["model_error"]
+        return Draws(u(kb, ranges["body_mass"]), u(kf, ranges["friction_scale"]), u(ks, ranges["sigma"]),
+                     u(km, (-me, me)), kn)
+
+    return jax.vmap(one)(jnp.asarray(index))
+
+
+def _plants(robot, draws: Draws, nominal_mass):
+    import jax
+
+    from . import params as P
+
+    plant = jax.vmap(lambda b, f: P.scale_params(P.add_human_arm(robot, b), 1.0, f))(draws.body_mass, draws.friction_scale)
+    nominal = jax.vmap(lambda e: P.scale_params(P.add_human_arm(robot, nominal_mass), 1.0 + e, 1.0))(draws.model_error)
+    return plant, nominal
+
+
+class Setup(NamedTuple):
+    controller: object
+    gains: object
+    reference: object
+    duration: float
+    cfg: object  # LoopConfig
+    options: object
+    robot: object
+    nominal_mass: float
+    backend: str
+
+
+def make_chunk_fn(setup: Setup):
+    """A jitted function (draws, mjx_models or None) -> per-draw metrics, sharded over devices."""
+    import jax
+
+    from .loop import rollout
+    from .metrics import compute_metrics
+    from .sharding import shard_batch
+
+    def per_draw(d, plant, nominal, mjx_model):
+        tr = rollout(plant, nominal, setup.controller, setup.gains, setup.reference, setup.duration, d.key,
+                     cfg=setup.cfg, options=setup.options, backend=setup.backend, mjx_model=mjx_model,
+                     disturbance_scale=d.sigma / setup.cfg.disturbance_sigma)
+        m = compute_metrics(tr)
+        out = {k: m[k] for k in METRICS}
+        out.update(diverged=tr.diverged, diverged_time=tr.diverged_time, diverged_joint=tr.diverged_joint)
+        return out
+
+    def chunk(draws, mjx_models):
+        draws = shard_batch(draws)
+        plant, nominal = _plants(setup.robot, draws, setup.nominal_mass)
+        if mjx_models is None:
+            return jax.vmap(lambda d, p, n: per_draw(d, p, n, None))(draws, plant, nominal)
+        return jax.vmap(per_draw)(draws, plant, nominal, shard_batch(mjx_models))
+
+    return jax.jit(chunk)
+
+
+def run(setup: Setup, n: int, seed: int, ranges: dict, chunk_per_device: int, progress=True, dtype=None):
+    """Metrics of n draws as numpy arrays, plus timing. Chunks of chunk_per_device x devices."""
+    import jax
+    import numpy as np
+
+    dtype = dtype or setup.robot.mass.dtype
+    n_dev = jax.device_count()
+    C = max(1, chunk_per_device) * n_dev
+    C = min(C, -(-n // n_dev) * n_dev)
+    fn = make_chunk_fn(setup)
+    results, t_compile, t0 = [], None, time.perf_counter()
+    n_chunks = -(-n // C)
+    for c in range(n_chunks):
+        idx = np.arange(c * C, (c + 1) * C) % n  # the last chunk wraps around; the extra rows are dropped
+        draws = sample_draws(seed, idx, ranges, dtype)
+        models = None
+        if setup.backend == "mjx":
+            from .mjx_plant import mjx_models
+
+            plant, _ = _plants(setup.robot, draws, setup.nominal_mass)
+            h = setup.cfg.h / setup.cfg.substeps if setup.cfg.mode == "sampled" else setup.cfg.h
+            models = mjx_models(plant, h, setup.cfg.integrator)
+        tc = time.perf_counter()
+        out = jax.tree.map(np.asarray, fn(draws, models))
+        if t_compile is None:
+            t_compile = time.perf_counter() - tc  # compile + first chunk
+            t_first = t_compile
+        keep = (c + 1) * C <= n and C or n - c * C
+        results.append(jax.tree.map(lambda x: x[:keep], out))
+        if progress:
+            done = min(n, (c + 1) * C)
+            el = time.perf_counter() - t0
+            per = (el - t_first) / max(1, c) if c else el
+            left = per * (n_chunks - c - 1)
+            bar = "#" * int(30 * done / n)
+            print(f"\r[{bar:<30}] {done}/{n} draws  {el:6.1f} s  ~{left:.0f} s left", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    wall = time.perf_counter() - t0
+    res = jax.tree.map(lambda *xs: np.concatenate(xs), *results)
+    draws = jax.tree.map(np.asarray, sample_draws(seed, np.arange(n), ranges, dtype))
+    run_s = wall - t_compile if n_chunks > 1 else wall
+    timing = {"wall_s": wall, "first_chunk_s (includes compile)": t_compile, "chunks": n_chunks, "chunk": C, "devices": n_dev,
+              "draws_per_s_after_first_chunk": (n - C) / (wall - t_compile) if n_chunks > 1 else None}
+    return res, draws, timing
+
+
+def _stats(x):
+    import numpy as np
+
+    if x.shape[0] == 0:
+        return None
+    return {"mean": x.mean(0).tolist(), "p50": np.percentile(x, 50, axis=0).tolist(),
+            "p95": np.percentile(x, 95, axis=0).tolist(), "max": x.max(0).tolist()}
+
+
+def summarize(res, draws, ranges, n_bins=8, n_worst=5):
+    import numpy as np
+
+    div = res["diverged"].astype(bool)
+    ok = ~div
+    summary = {"n": int(div.size), "diverged": int(div.sum())}
+    for k in METRICS:
+        summary[k] = _stats(res[k][ok])
+    if div.any():
+        t = res["diverged_time"][div]
+        j = res["diverged_joint"][div]
+        summary["divergence"] = {"first_time_s": {"min": float(t.min()), "p50": float(np.median(t))},
+                                 "joint_counts": {str(int(q) + 1): int((j == q).sum()) for q in np.unique(j)}}
+    lo, hi = ranges["sigma"]
+    edges = np.linspace(lo, hi, n_bins + 1)
+    b = np.clip(np.digitize(draws.sigma, edges) - 1, 0, n_bins - 1)
+    summary["divergence_by_sigma"] = [{"sigma": [float(edges[i]), float(edges[i + 1])], "n": int((b == i).sum()),
+                                       "diverged": int(div[b == i].sum())} for i in range(n_bins)]
+    score = np.where(div, np.inf, res["rmse"].mean(1))
+    worst = np.argsort(-score)[:n_worst]
+    summary["worst"] = [{"draw": int(i), "diverged": bool(div[i]), "mean_rmse": None if div[i] else float(score[i]),
+                         "body_mass": float(draws.body_mass[i]), "friction_scale": float(draws.friction_scale[i]),
+                         "sigma": float(draws.sigma[i]), "model_error": float(draws.model_error[i]),
+                         **({"diverged_time_s": float(res["diverged_time"][i]), "diverged_joint": int(res["diverged_joint"][i]) + 1} if div[i] else {})}
+                        for i in worst]
+    return summary
+
+
+def plot(out_dir, setup: Setup, res, draws, summary, seed, ranges, dtype):
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .loop import rollout
+
+    files = {}
+    ok = ~res["diverged"].astype(bool)
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    if ok.any():
+        ax.boxplot([res["rmse"][ok][:, j] for j in range(7)], whis=(5, 95), showfliers=True)
+    ax.set_xticks(range(1, 8), [f"J{j + 1}" for j in range(7)])
+    ax.set_ylabel("RMSE [rad]")
+    ax.set_title(f"RMSE per joint over {int(ok.sum())} draws (whiskers 5-95 %), {summary['diverged']} diverged", fontsize=9)
+    fig.tight_layout()
+    files["rmse.png"] = fig
+    # The worst draws, re-run one at a time for their trajectories.
+    worst = [w["draw"] for w in summary["worst"][:3]]
+    fig, axes = plt.subplots(len(worst), 1, figsize=(7, 2.2 * max(1, len(worst))), squeeze=False)
+    d_all = sample_draws(seed, np.asarray(worst), ranges, dtype)
+    plant, nominal = _plants(setup.robot, d_all, setup.nominal_mass)
+    for r, i in enumerate(worst):
+        take = lambda t: jax.tree.map(lambda x: x[r], t)
+        d = take(d_all)
+        tr = rollout(take(plant), take(nominal), setup.controller, setup.gains, setup.reference, setup.duration, d.key,
+                     cfg=setup.cfg, options=setup.options, backend=setup.backend,
+                     disturbance_scale=d.sigma / setup.cfg.disturbance_sigma)
+        e = np.asarray(tr.e)
+        j = int(np.argmax(np.sqrt((e**2).mean(0))))
+        ax = axes[r, 0]
+        ax.plot(tr.t, tr.q_des[:, j], "k--", lw=1, label="reference")
+        ax.plot(tr.t, tr.q[:, j], lw=1, label="joint")
+        if bool(tr.diverged):
+            ax.axvline(float(tr.diverged_time), color="r", lw=0.8, label="diverged")
+        ax.set_ylabel(f"J{j + 1} [rad]")
+        ax.set_title(f"draw {i}: body {float(d.body_mass):.0f} kg, friction x{float(d.friction_scale):.2f}, "
+                     f"sigma {float(d.sigma):.2f}, model error {float(d.model_error):+.2f}", fontsize=8)
+        ax.legend(fontsize=6, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    files["worst.png"] = fig
+    fig, ax = plt.subplots(figsize=(6, 3))
+    bins = summary["divergence_by_sigma"]
+    mid = [(b["sigma"][0] + b["sigma"][1]) / 2 for b in bins]
+    rate = [b["diverged"] / b["n"] if b["n"] else np.nan for b in bins]
+    ax.plot(mid, rate, "o-")
+    ax.set_xlabel("disturbance sigma [N m]")
+    ax.set_ylabel("divergence rate")
+    ax.set_ylim(-0.05, 1.05)
+    fig.tight_layout()
+    files["divergence.png"] = fig
+    for name, fig in files.items():
+        fig.savefig(os.path.join(out_dir, name), dpi=90)
+        plt.close(fig)
+    return list(files)
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--gains", default="configs/tuned/default.toml", help="gain file (schema of configs/paper.toml)")
+    ap.add_argument("--controller", help="default: the gain file's")
+    ap.add_argument("--seeds", type=int, default=256, help="number of draws")
+    ap.add_argument("--duration", type=float, default=2.0, help="s per rollout")
+    ap.add_argument("--mode", default="sampled", choices=["sampled", "continuous"])
+    ap.add_argument("--backend", default="native", choices=["native", "mjx"])
+    ap.add_argument("--reference", default="hand_to_mouth", choices=["hand_to_mouth", "sine"])
+    ap.add_argument("--control-rate", type=float, default=1000.0)
+    ap.add_argument("--substeps", type=int, default=2)
+    ap.add_argument("--memory", type=float, default=0.25, help="GL memory, s")
+    ap.add_argument("--body-mass", type=float, nargs=2, default=[50.0, 110.0])
+    ap.add_argument("--friction-scale", type=float, nargs=2, default=[0.5, 1.5])
+    ap.add_argument("--sigma", type=float, nargs=2, default=[0.0, 2.0], help="disturbance level range, N m")
+    ap.add_argument("--model-error", type=float, default=0.2)
+    ap.add_argument("--nominal-mass", type=float, default=75.0)
+    ap.add_argument("--chunk", type=int, default=64, help="draws per device per chunk")
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="results/mc/run")
+    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--quiet", action="store_true")
+    return ap.parse_args(argv)
+
+
+def _check(args):
+    from tuning.config import ConfigError
+
+    def bad(key, msg, fix):
+        raise ConfigError(f"--{key}: {msg}; {fix}")
+
+    if args.seeds < 1:
+        bad("seeds", f"{args.seeds}", "give at least 1 draw")
+    if not args.duration > 0 or not math.isfinite(args.duration):
+        bad("duration", f"{args.duration}", "give a duration > 0 s")
+    for k in ("body_mass", "friction_scale", "sigma"):
+        lo, hi = getattr(args, k)
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi or lo < 0:
+            bad(k.replace("_", "-"), f"[{lo}, {hi}]", "give low <= high, both finite and >= 0")
+    if args.body_mass[0] <= 0:
+        bad("body-mass", f"{args.body_mass}", "body masses must be > 0 kg")
+    if not 0 <= args.model_error < 1:
+        bad("model-error", f"{args.model_error}", "give a relative error in [0, 1)")
+    if args.chunk < 1:
+        bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
+
+
+def main(argv=None):
+    args = _parse(argv)
+    from tuning.config import ConfigError, load_gain_file
+
+    try:
+        _check(args)
+        name, table = load_gain_file(args.gains)
+    except ConfigError as exc:
+        print(f"marse-mc: {exc}", file=sys.stderr)
+        raise SystemExit(2)
+    from .sharding import use_all_cpu_cores
+
+    use_all_cpu_cores()
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import params as P
+    from . import references as RF
+    from .controllers import ControlOptions, get_controller, make_gains
+    from .loop import LoopConfig
+
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    robot = P.etsmarse_params()
+    robot = jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, robot)
+    if args.mode == "continuous":
+        robot = robot._replace(torque_limit=jnp.full(7, jnp.inf, dtype), backlash=jnp.zeros(7, dtype))
+    gains = make_gains(dtype=dtype, **table)
+    setup = Setup(controller=get_controller(args.controller or name), gains=gains,
+                  reference=RF.hand_to_mouth() if args.reference == "hand_to_mouth" else RF.sine(),
+                  duration=args.duration,
+                  cfg=LoopConfig(mode=args.mode, h=1.0 / args.control_rate, substeps=args.substeps, disturbance_sigma=1.0),
+                  options=ControlOptions(memory_s=args.memory), robot=robot, nominal_mass=args.nominal_mass, backend=args.backend)
+    ranges = {"body_mass": args.body_mass, "friction_scale": args.friction_scale, "sigma": args.sigma, "model_error": args.model_error}
+    if not args.quiet:
+        print(f"marse-mc: {setup.controller.name} ({args.gains}), {args.seeds} draws x {args.duration:g} s, {args.mode} mode, "
+              f"{args.backend} backend, {args.dtype}, {jax.device_count()} x {jax.devices()[0].device_kind}", flush=True)
+    res, draws, timing = run(setup, args.seeds, args.seed, ranges, args.chunk, progress=not args.quiet, dtype=dtype)
+    summary = summarize(res, draws, ranges)
+    steps = int(round(args.duration * args.control_rate))
+    if timing["draws_per_s_after_first_chunk"]:
+        timing["closed_loop_steps_per_s"] = timing["draws_per_s_after_first_chunk"] * steps
+    summary["timing"] = timing
+    summary["setup"] = {"gains_file": args.gains, "controller": setup.controller.name, "duration_s": args.duration, "mode": args.mode,
+                        "backend": args.backend, "dtype": args.dtype, "control_rate_hz": args.control_rate, "substeps": args.substeps,
+                        "reference": args.reference, "ranges": ranges, "nominal_mass": args.nominal_mass, "seed": args.seed,
+                        "device": f"{jax.device_count()} x {jax.devices()[0].device_kind}", "jax": jax.__version__}
+    for k in METRICS:  # a non-finite statistic would be a bug of ours: refuse to write it
+        if summary[k] is not None and not np.all(np.isfinite(np.asarray(summary[k]["max"]))):
+            print(f"marse-mc: non-finite {k} among non-diverged draws; nothing written", file=sys.stderr)
+            raise SystemExit(1)
+    from tuning.config import atomic_write
+
+    os.makedirs(args.out, exist_ok=True)
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **{f"draw_{k}": np.asarray(v) for k, v in draws._asdict().items()}, **{k: np.asarray(v) for k, v in res.items()})
+    atomic_write(os.path.join(args.out, "draws.npz"), buf.getvalue(), mode="wb")
+    if not args.no_plots:
+        plot(args.out, setup, res, draws, summary, args.seed, ranges, dtype)
+    atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=1))
+    if not args.quiet:
+        r = summary["rmse"]
+        print(f"diverged {summary['diverged']}/{summary['n']}"
+              + (f"; RMSE mean {np.array2string(np.array(r['mean']), precision=4)} p95 {np.array2string(np.array(r['p95']), precision=4)}" if r else ""))
+        print(f"wrote {args.out}/summary.json ({timing['wall_s']:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
