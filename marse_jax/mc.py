@@ -10,6 +10,7 @@ Each draw i (from ``fold_in(PRNGKey(seed), i)``, so a draw does not depend on ch
   * nominal-model error: the controller's model carries a --nominal-mass person, with every mass
     and inertia scaled by (1 + err), err uniform in [-model_error, model_error];
   * the noise seed of E(t).
+Every rollout starts at rest on the reference's first pose.
 The draws run as vmapped rollouts, C per device per chunk, sharded over every local device (the
 CPU's cores, forced as host devices, or every GPU of the host), with a progress line. Outputs in
 DIR: summary.json (statistics over the draws that did not diverge, the divergence count, rate
@@ -69,6 +70,13 @@ def _plants(robot, draws: Draws, nominal_mass):
     return plant, nominal
 
 
+def _q0(setup, plant):
+    """Every rollout starts at rest on the reference's first pose."""
+    import jax.numpy as jnp
+
+    return setup.reference(jnp.asarray(0.0, plant.mass.dtype))[0]
+
+
 class Setup(NamedTuple):
     controller: object
     gains: object
@@ -92,7 +100,7 @@ def make_chunk_fn(setup: Setup):
     def per_draw(d, plant, nominal, mjx_model):
         tr = rollout(plant, nominal, setup.controller, setup.gains, setup.reference, setup.duration, d.key,
                      cfg=setup.cfg, options=setup.options, backend=setup.backend, mjx_model=mjx_model,
-                     disturbance_scale=d.sigma / setup.cfg.disturbance_sigma)
+                     disturbance_scale=d.sigma / setup.cfg.disturbance_sigma, q0=_q0(setup, plant))
         m = compute_metrics(tr)
         out = {k: m[k] for k in METRICS}
         out.update(diverged=tr.diverged, diverged_time=tr.diverged_time, diverged_joint=tr.diverged_joint)
@@ -217,12 +225,21 @@ def plot(out_dir, setup: Setup, res, draws, summary, seed, ranges, dtype):
     fig, axes = plt.subplots(len(worst), 1, figsize=(7, 2.2 * max(1, len(worst))), squeeze=False)
     d_all = sample_draws(seed, np.asarray(worst), ranges, dtype)
     plant, nominal = _plants(setup.robot, d_all, setup.nominal_mass)
+    models = None
+    if setup.backend == "mjx":
+        from .mjx_plant import mjx_models
+
+        models = mjx_models(plant, setup.cfg.h / setup.cfg.substeps if setup.cfg.mode == "sampled" else setup.cfg.h, setup.cfg.integrator)
+
+    def one(d, p, nm, mm):
+        return rollout(p, nm, setup.controller, setup.gains, setup.reference, setup.duration, d.key, cfg=setup.cfg,
+                       options=setup.options, backend=setup.backend, mjx_model=mm,
+                       disturbance_scale=d.sigma / setup.cfg.disturbance_sigma, q0=_q0(setup, p))
+
+    trs = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None if models is None else 0)))(d_all, plant, nominal, models)
     for r, i in enumerate(worst):
         take = lambda t: jax.tree.map(lambda x: x[r], t)
-        d = take(d_all)
-        tr = rollout(take(plant), take(nominal), setup.controller, setup.gains, setup.reference, setup.duration, d.key,
-                     cfg=setup.cfg, options=setup.options, backend=setup.backend,
-                     disturbance_scale=d.sigma / setup.cfg.disturbance_sigma)
+        d, tr = take(d_all), take(trs)
         e = np.asarray(tr.e)
         j = int(np.argmax(np.sqrt((e**2).mean(0))))
         ax = axes[r, 0]

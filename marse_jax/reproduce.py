@@ -35,8 +35,9 @@ def _scenario_params():
     return plant, plant
 
 
-def run_mode(mode: str, duration: float, log=print):
-    """Run the six rollouts of one mode; return (trajectories, metrics dict) as numpy."""
+def run_mode(mode: str, duration: float, log=print, backend="native"):
+    """Run the six rollouts of one mode; return (trajectories, metrics dict) as numpy.
+    ``backend="mjx"``: the plant's rigid-body dynamics from MuJoCo MJX (marse_jax.mjx_plant)."""
     import jax
     import numpy as np
 
@@ -47,13 +48,20 @@ def run_mode(mode: str, duration: float, log=print):
     gains = mj.paper_gains()
     ref = RF.sine()
     trajs, entries = {}, {}
+
+    def mjx_model(cfg):
+        from marse_jax.mjx_plant import mjx_model as build
+
+        return build(plant, cfg.h / cfg.substeps if cfg.mode == "sampled" else cfg.h, cfg.integrator)
+
     for name in CONTROLLER_NAMES:
         ctrl = mj.get_controller(name)
         for case, sigma in CASES:
             cfg = mj.LoopConfig(mode=mode, h=1e-3 if mode == "continuous" else 1.0 / CONTROL_RATE_HZ,
                                 substeps=PLANT_SUBSTEPS, disturbance_sigma=sigma)
             t0 = time.perf_counter()
-            f = jax.jit(lambda pl, nom, g, key: mj.rollout(pl, nom, ctrl, g, ref, duration, key, cfg=cfg))
+            f = jax.jit(lambda pl, nom, g, key: mj.rollout(pl, nom, ctrl, g, ref, duration, key, cfg=cfg, backend=backend,
+                                                          mjx_model=None if backend == "native" else mjx_model(cfg)))
             tr = jax.tree.map(np.asarray, f(plant, nominal, gains, jax.random.PRNGKey(SEED)))
             key = f"{name}/{case}"
             trajs[key] = tr
@@ -296,6 +304,8 @@ def main(argv=None):
     ap.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
     ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10; the paper gives none)")
     ap.add_argument("--mode", choices=["both", "continuous", "sampled"], default="both")
+    ap.add_argument("--backend", choices=["native", "mjx"], default="native",
+                    help="plant dynamics: our Newton-Euler (default) or MuJoCo MJX on the same MJCF")
     args = ap.parse_args(argv)
     if not (args.duration > 0 and args.duration <= 600):
         ap.error(f"--duration must be in (0, 600] s, got {args.duration}")
@@ -303,7 +313,7 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     modes = ["continuous", "sampled"] if args.mode == "both" else [args.mode]
-    results = {m: run_mode(m, args.duration) for m in modes}
+    results = {m: run_mode(m, args.duration, backend=args.backend) for m in modes}
     sweep = rate_sweep() if "sampled" in modes else None
     # Write everything into a temporary folder first, then move it into place: no half-written output.
     parent = os.path.dirname(os.path.abspath(args.out)) or "."

@@ -1,5 +1,6 @@
 """The tuning loss: closed-loop tracking cost, vmapped over noise seeds and plant draws.
 
+Every rollout starts at rest on the reference's first pose (inside Table 1's ranges).
 Per rollout (time averages over the run, joints summed):
     cost = w_ise mean_t sum_j e_j^2 + w_u mean_t sum_j u_j^2 + w_tv sum_j TV(u_j) / T
            + w_ws mean_t sum_j (max(0, q_j - q_max,j)^2 + max(0, q_min,j - q_j)^2)
@@ -105,7 +106,8 @@ def draw(key, n: int, sc: Scenario):
 def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=False):
     """(cost, diverged, trajectory) of one rollout. ``phi``: boundary-layer width (tanh sign)."""
     opts = sc.options._replace(sign="exact") if exact_sign else sc.options._replace(sign="tanh", phi=phi)
-    tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts)
+    q0 = sc.reference(jnp.asarray(0.0, plant.mass.dtype))[0]  # at rest on the reference's first pose
+    tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts, q0=q0)
     w_ise, w_u, w_tv, w_ws = sc.weights
     ise = jnp.mean(jnp.sum(tr.e**2, axis=1))
     effort = jnp.mean(jnp.sum(tr.u**2, axis=1))

@@ -1,0 +1,214 @@
+"""Closed-loop arm-steps/s against batch size, side by side in one process (issue 6).
+
+    python benchmarks/suite.py [--batches 1 16 256 ...] [--steps 200] [--dtype float32] [--json FILE]
+
+One arm-step = one 1 kHz control period of the 7-DOF arm with one RK4 plant step.
+  * ours: marse_jax.rollout, NCFPIDSMC, sampled-data loop, GL memory L = 1000 samples (1 s),
+    vmapped over the batch (noise seeds), on the default JAX device;
+  * mjx-pd: the same arm (to_mjcf) under MJX, a plain joint PD, mjx.step (RK4) in a lax.scan, vmapped;
+  * mujoco-c: the same arm with MuJoCo position actuators (the same PD in C), mujoco.rollout on all
+    CPU threads, open-loop reference as ctrl;
+  * numpy: a plain Python loop over mj_step with the PD in NumPy (batch run one after another).
+Compile time is reported apart (first call minus a warm call). Roofline: XLA's cost analysis of
+our compiled rollout (FLOPs and bytes accessed per arm-step) against the device's peak numbers
+given with --peak-flops / --peak-bw (defaults: an H200's FP32 67 TFLOP/s and 4.8 TB/s when a GPU
+is found, else none).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _bench(fn, *args, reps=3):
+    import jax
+
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t)
+    return first - best, best
+
+
+KP, KD = 100.0, 10.0
+
+
+def ours(B, steps, dtype, reps):
+    import jax
+    import jax.numpy as jnp
+
+    import marse_jax as mj
+    from marse_jax import references as RF
+
+    p = jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x,
+                     mj.add_human_arm(mj.etsmarse_params(), 75.0))
+    g = mj.make_gains(dtype=dtype, kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+    cfg = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5)
+    opts = mj.ControlOptions(memory_s=1.0)
+    ref = RF.hand_to_mouth()
+    ctrl = mj.get_controller("NCFPIDSMC")
+
+    def run(keys):
+        tr = jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, steps * 1e-3, k, cfg=cfg, options=opts))(keys)
+        return tr.q[:, -1], tr.diverged
+
+    keys = jax.random.split(jax.random.PRNGKey(0), B)
+    f = jax.jit(run)
+    comp, t = _bench(f, keys, reps=reps)
+    cost = None
+    try:
+        ca = f.lower(keys).compile().cost_analysis()
+        ca = ca[0] if isinstance(ca, list) else ca
+        cost = {"flops": float(ca.get("flops", 0)) / (B * steps), "bytes": float(ca.get("bytes accessed", 0)) / (B * steps)}
+    except Exception:  # noqa: BLE001
+        pass
+    return comp, B * steps / t, cost
+
+
+def _model_xml(actuators: bool):
+    import marse_jax as mj
+
+    xml = mj.to_mjcf(mj.add_human_arm(mj.etsmarse_params(), 75.0), timestep=1e-3, integrator="RK4")
+    if actuators:
+        acts = "".join(f'<position joint="j{i + 1}" kp="{KP}" kv="{KD}" ctrlrange="-10 10" ctrllimited="false"/>' for i in range(7))
+        xml = xml.replace("</mujoco>", f"<actuator>{acts}</actuator></mujoco>")
+    return xml
+
+
+def mjx_pd(B, steps, dtype, reps):
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    from mujoco import mjx
+
+    from marse_jax import references as RF
+
+    m = mjx.put_model(mujoco.MjModel.from_xml_string(_model_xml(False)))
+    ref = RF.hand_to_mouth()
+
+    def one(k):
+        d0 = mjx.make_data(m)
+        d0 = d0.replace(qpos=d0.qpos + 0.01 * jax.random.normal(k, d0.qpos.shape, d0.qpos.dtype))
+
+        def body(d, i):
+            r, rd, _ = ref(i * 1e-3)
+            tau = KP * (r - d.qpos) + KD * (rd - d.qvel)
+            return mjx.step(m, d.replace(qfrc_applied=tau)), None
+
+        d, _ = jax.lax.scan(body, d0, jnp.arange(steps, dtype=d0.qpos.dtype))
+        return d.qpos
+
+    f = jax.jit(jax.vmap(one))
+    keys = jax.random.split(jax.random.PRNGKey(0), B)
+    comp, t = _bench(f, keys, reps=reps)
+    return comp, B * steps / t
+
+
+def mujoco_c(B, steps):
+    import mujoco
+    import numpy as np
+    from mujoco import rollout
+
+    from marse_jax import references as RF
+
+    m = mujoco.MjModel.from_xml_string(_model_xml(True))
+    nthread = os.cpu_count()
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    r = np.asarray(RF.hand_to_mouth()(np.arange(steps) * 1e-3)[0])  # (steps, 7)
+    ctrl = np.broadcast_to(r, (B, steps, 7)).copy()
+    state0 = np.zeros((B, mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
+    with rollout.Rollout(nthread=nthread) as ro:
+        ro.rollout([m] * B, datas, state0, ctrl)  # warm
+        t = time.perf_counter()
+        ro.rollout([m] * B, datas, state0, ctrl)
+        dt = time.perf_counter() - t
+    return B * steps / dt, nthread
+
+
+def numpy_loop(steps):
+    import mujoco
+    import numpy as np
+
+    from marse_jax import references as RF
+
+    m = mujoco.MjModel.from_xml_string(_model_xml(False))
+    d = mujoco.MjData(m)
+    ref = RF.hand_to_mouth()
+    rs = [np.asarray(x) for x in ref(np.arange(steps) * 1e-3)[:2]]
+    t = time.perf_counter()
+    for i in range(steps):
+        d.qfrc_applied[:] = KP * (rs[0][i] - d.qpos) + KD * (rs[1][i] - d.qvel)
+        mujoco.mj_step(m, d)
+    return steps / (time.perf_counter() - t)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 1024])
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--skip", nargs="*", default=[], help="any of ours mjx mujoco numpy")
+    ap.add_argument("--peak-flops", type=float)
+    ap.add_argument("--peak-bw", type=float)
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    import jax
+    import jax.numpy as jnp
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    dev = jax.devices()[0]
+    gpu = dev.platform == "gpu"
+    peak_flops = args.peak_flops or (67e12 if gpu else None)
+    peak_bw = args.peak_bw or (4.8e12 if gpu else None)
+    print(f"device {dev.device_kind} ({dev.platform}), {args.dtype}, {args.steps} arm-steps per rollout, {os.cpu_count()} CPU threads")
+    print(f"{'batch':>7} | {'ours':>10} {'(compile)':>9} | {'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} | roofline")
+    rows = []
+    np_rate = None if "numpy" in args.skip else numpy_loop(min(args.steps, 2000))
+    for B in args.batches:
+        row = {"batch": B}
+        if "ours" not in args.skip:
+            c, r, cost = ours(B, args.steps, dtype, args.reps)
+            row.update(ours_steps_per_s=r, ours_compile_s=c, ours_cost_per_step=cost)
+            if cost and peak_flops and peak_bw:
+                bound = min(peak_flops / max(cost["flops"], 1e-30), peak_bw / max(cost["bytes"], 1e-30))
+                row["roofline_steps_per_s"] = bound
+                row["roofline_fraction"] = r / bound
+        if "mjx" not in args.skip:
+            c, r = mjx_pd(B, args.steps, dtype, args.reps)
+            row.update(mjx_pd_steps_per_s=r, mjx_pd_compile_s=c)
+        if "mujoco" not in args.skip:
+            r, nt = mujoco_c(B, args.steps)
+            row.update(mujoco_c_steps_per_s=r, mujoco_c_threads=nt)
+        rows.append(row)
+        g = lambda k: row.get(k)
+        fmt = lambda v: f"{v:10.3g}" if v else f"{'-':>10}"
+        ratio = lambda a, b: f"{a / b:8.2f}" if a and b else f"{'-':>8}"
+        roof = f"{100 * row['roofline_fraction']:.1f} % of {row['roofline_steps_per_s']:.3g}" if "roofline_fraction" in row else (
+            f"{cost['flops']:.3g} FLOP, {cost['bytes']:.3g} B per step" if g("ours_cost_per_step") else "")
+        print(f"{B:7d} | {fmt(g('ours_steps_per_s'))} {g('ours_compile_s') or 0:9.1f} | {fmt(g('mjx_pd_steps_per_s'))} "
+              f"{g('mjx_pd_compile_s') or 0:9.1f} | {fmt(g('mujoco_c_steps_per_s'))} | {ratio(g('ours_steps_per_s'), g('mjx_pd_steps_per_s'))} "
+              f"{ratio(g('ours_steps_per_s'), g('mujoco_c_steps_per_s')):>7} | {roof}", flush=True)
+    if np_rate:
+        print(f"numpy loop over mj_step (one arm, Python): {np_rate:.3g} arm-steps/s")
+    out = {"device": f"{dev.device_kind} ({dev.platform})", "dtype": args.dtype, "steps": args.steps, "cpu_threads": os.cpu_count(),
+           "numpy_loop_steps_per_s": np_rate, "peak_flops": peak_flops, "peak_bw": peak_bw, "rows": rows}
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""marse-mc: the sharded run equals the unsharded one; the summary is what the draws say."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _run(out, devices, chunk, extra=()):
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
+    cmd = [sys.executable, "-m", "marse_jax.mc", "--seeds", "8", "--duration", "0.1", "--chunk", str(chunk),
+           "--sigma", "0", "3", "--out", str(out), "--no-plots", "--quiet", *extra]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads((out / "summary.json").read_text()), np.load(out / "draws.npz")
+
+
+def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
+    one, d1 = _run(tmp_path / "one", 1, 3)  # 3 chunks of 3, the last wrapping round
+    four, d4 = _run(tmp_path / "four", 4, 1)  # 2 chunks of 4, one draw per device
+    assert one["timing"]["devices"] == 1 and four["timing"]["devices"] == 4
+    # Same draws (they depend on the draw index only) ...
+    for k in ("draw_body_mass", "draw_sigma", "draw_model_error", "draw_key"):
+        np.testing.assert_array_equal(d1[k], d4[k])
+    # ... and the same per-draw results. Not bitwise: XLA may vectorise a batch of 3 and a batch
+    # of 1 differently (fused multiply-adds), so rounding differs; 1e-9 relative is far below any
+    # difference a wrong pairing of draws and results would make (the draws differ by O(1)).
+    for k in ("rmse", "peak_torque", "max_abs_error"):
+        np.testing.assert_allclose(d4[k], d1[k], rtol=1e-9, atol=1e-12)
+    assert one["n"] == four["n"] == 8 and one["diverged"] == four["diverged"]
+    for k in ("rmse", "peak_torque"):
+        for stat in ("mean", "p50", "p95", "max"):
+            np.testing.assert_allclose(four[k][stat], one[k][stat], rtol=1e-9)
+    # The summary is the draws' statistics (recomputed here from draws.npz).
+    ok = ~d1["diverged"].astype(bool)
+    np.testing.assert_allclose(one["rmse"]["p95"], np.percentile(d1["rmse"][ok], 95, axis=0), rtol=1e-12)
+    assert one["diverged"] == int((~ok).sum())
+
+
+@pytest.mark.parametrize("args, key", [
+    (["--seeds", "0"], "--seeds"),
+    (["--body-mass", "80", "50"], "--body-mass"),
+    (["--model-error", "1.5"], "--model-error"),
+    (["--gains", "/nonexistent.toml"], "does not exist"),
+])
+def test_bad_arguments_are_refused_and_nothing_written(tmp_path, capsys, args, key):
+    from marse_jax import mc
+
+    out = tmp_path / "mc"
+    with pytest.raises(SystemExit) as exc:
+        mc.main(["--out", str(out), *args])
+    assert exc.value.code == 2
+    assert key in capsys.readouterr().err
+    assert not out.exists()
