@@ -5,6 +5,7 @@
 One arm-step = one 1 kHz control period of the 7-DOF arm with one RK4 plant step.
   * ours: marse_jax.rollout, NCFPIDSMC, sampled-data loop, GL memory L = 1000 samples (1 s),
     vmapped over the batch (noise seeds), on the default JAX device;
+  * ours-mjx: the same rollout with backend="mjx" (the plant stepped by mjx.step);
   * mjx-pd: the same arm (to_mjcf) under MJX, a plain joint PD, mjx.step (RK4) in a lax.scan, vmapped;
   * mujoco-c: the same arm with MuJoCo position actuators (the same PD in C), mujoco.rollout on all
     CPU threads, open-loop reference as ctrl;
@@ -39,10 +40,12 @@ def _bench(fn, *args, reps=3):
     return first - best, best
 
 
-KP, KD = 100.0, 10.0
+# A plain joint PD that is stable at 1 ms on every link (the wrist links weigh ~1e-3 kg m^2: kd h / I < 2).
+KP = [200.0, 200.0, 100.0, 100.0, 10.0, 10.0, 2.0]
+KD = [20.0, 20.0, 10.0, 10.0, 0.5, 0.5, 0.1]
 
 
-def ours(B, steps, dtype, reps):
+def ours(B, steps, dtype, reps, backend="native"):
     import jax
     import jax.numpy as jnp
 
@@ -58,7 +61,7 @@ def ours(B, steps, dtype, reps):
     ctrl = mj.get_controller("NCFPIDSMC")
 
     def run(keys):
-        tr = jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, steps * 1e-3, k, cfg=cfg, options=opts))(keys)
+        tr = jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, steps * 1e-3, k, cfg=cfg, options=opts, backend=backend))(keys)
         return tr.q[:, -1], tr.diverged
 
     keys = jax.random.split(jax.random.PRNGKey(0), B)
@@ -79,8 +82,9 @@ def _model_xml(actuators: bool):
 
     xml = mj.to_mjcf(mj.add_human_arm(mj.etsmarse_params(), 75.0), timestep=1e-3, integrator="RK4")
     if actuators:
-        acts = "".join(f'<position joint="j{i + 1}" kp="{KP}" kv="{KD}" ctrlrange="-10 10" ctrllimited="false"/>' for i in range(7))
-        xml = xml.replace("</mujoco>", f"<actuator>{acts}</actuator></mujoco>")
+        # The MJCF's motors (ctrl 0..6, left at zero) plus position servos with damping (ctrl 7..13).
+        acts = "".join(f'<position joint="j{i + 1}" kp="{KP[i]}" kv="{KD[i]}"/>' for i in range(7))
+        xml = xml.replace("</actuator>", f"{acts}</actuator>")
     return xml
 
 
@@ -101,7 +105,7 @@ def mjx_pd(B, steps, dtype, reps):
 
         def body(d, i):
             r, rd, _ = ref(i * 1e-3)
-            tau = KP * (r - d.qpos) + KD * (rd - d.qvel)
+            tau = jnp.asarray(KP) * (r - d.qpos) + jnp.asarray(KD) * (rd - d.qvel)
             return mjx.step(m, d.replace(qfrc_applied=tau)), None
 
         d, _ = jax.lax.scan(body, d0, jnp.arange(steps, dtype=d0.qpos.dtype))
@@ -123,8 +127,10 @@ def mujoco_c(B, steps):
     m = mujoco.MjModel.from_xml_string(_model_xml(True))
     nthread = os.cpu_count()
     datas = [mujoco.MjData(m) for _ in range(nthread)]
-    r = np.asarray(RF.hand_to_mouth()(np.arange(steps) * 1e-3)[0])  # (steps, 7)
-    ctrl = np.broadcast_to(r, (B, steps, 7)).copy()
+    import jax
+
+    r = np.asarray(jax.vmap(RF.hand_to_mouth())(np.arange(steps) * 1e-3)[0])  # (steps, 7)
+    ctrl = np.concatenate([np.zeros((B, steps, 7)), np.broadcast_to(r, (B, steps, 7))], axis=-1)
     state0 = np.zeros((B, mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
     with rollout.Rollout(nthread=nthread) as ro:
         ro.rollout([m] * B, datas, state0, ctrl)  # warm
@@ -143,10 +149,12 @@ def numpy_loop(steps):
     m = mujoco.MjModel.from_xml_string(_model_xml(False))
     d = mujoco.MjData(m)
     ref = RF.hand_to_mouth()
-    rs = [np.asarray(x) for x in ref(np.arange(steps) * 1e-3)[:2]]
+    import jax
+
+    rs = [np.asarray(x) for x in jax.vmap(ref)(np.arange(steps) * 1e-3)[:2]]
     t = time.perf_counter()
     for i in range(steps):
-        d.qfrc_applied[:] = KP * (rs[0][i] - d.qpos) + KD * (rs[1][i] - d.qvel)
+        d.qfrc_applied[:] = np.asarray(KP) * (rs[0][i] - d.qpos) + np.asarray(KD) * (rs[1][i] - d.qvel)
         mujoco.mj_step(m, d)
     return steps / (time.perf_counter() - t)
 
@@ -157,7 +165,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--skip", nargs="*", default=[], help="any of ours mjx mujoco numpy")
+    ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx mjx mujoco numpy")
     ap.add_argument("--peak-flops", type=float)
     ap.add_argument("--peak-bw", type=float)
     ap.add_argument("--json")
@@ -173,7 +181,7 @@ def main(argv=None):
     peak_flops = args.peak_flops or (67e12 if gpu else None)
     peak_bw = args.peak_bw or (4.8e12 if gpu else None)
     print(f"device {dev.device_kind} ({dev.platform}), {args.dtype}, {args.steps} arm-steps per rollout, {os.cpu_count()} CPU threads")
-    print(f"{'batch':>7} | {'ours':>10} {'(compile)':>9} | {'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} | roofline")
+    print(f"{'batch':>7} | {'ours':>10} {'(compile)':>9} | {'ours-mjx':>10} {'(compile)':>9} | {'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} | roofline")
     rows = []
     np_rate = None if "numpy" in args.skip else numpy_loop(min(args.steps, 2000))
     for B in args.batches:
@@ -185,6 +193,9 @@ def main(argv=None):
                 bound = min(peak_flops / max(cost["flops"], 1e-30), peak_bw / max(cost["bytes"], 1e-30))
                 row["roofline_steps_per_s"] = bound
                 row["roofline_fraction"] = r / bound
+        if "ours-mjx" not in args.skip:
+            c, r, _ = ours(B, args.steps, dtype, args.reps, backend="mjx")
+            row.update(ours_mjx_steps_per_s=r, ours_mjx_compile_s=c)
         if "mjx" not in args.skip:
             c, r = mjx_pd(B, args.steps, dtype, args.reps)
             row.update(mjx_pd_steps_per_s=r, mjx_pd_compile_s=c)
@@ -197,7 +208,8 @@ def main(argv=None):
         ratio = lambda a, b: f"{a / b:8.2f}" if a and b else f"{'-':>8}"
         roof = f"{100 * row['roofline_fraction']:.1f} % of {row['roofline_steps_per_s']:.3g}" if "roofline_fraction" in row else (
             f"{cost['flops']:.3g} FLOP, {cost['bytes']:.3g} B per step" if g("ours_cost_per_step") else "")
-        print(f"{B:7d} | {fmt(g('ours_steps_per_s'))} {g('ours_compile_s') or 0:9.1f} | {fmt(g('mjx_pd_steps_per_s'))} "
+        print(f"{B:7d} | {fmt(g('ours_steps_per_s'))} {g('ours_compile_s') or 0:9.1f} | {fmt(g('ours_mjx_steps_per_s'))} "
+              f"{g('ours_mjx_compile_s') or 0:9.1f} | {fmt(g('mjx_pd_steps_per_s'))} "
               f"{g('mjx_pd_compile_s') or 0:9.1f} | {fmt(g('mujoco_c_steps_per_s'))} | {ratio(g('ours_steps_per_s'), g('mjx_pd_steps_per_s'))} "
               f"{ratio(g('ours_steps_per_s'), g('mujoco_c_steps_per_s')):>7} | {roof}", flush=True)
     if np_rate:
