@@ -40,9 +40,25 @@ def _bench(fn, *args, reps=3):
     return first - best, best
 
 
-# A plain joint PD that is stable at 1 ms on every link (the wrist links weigh ~1e-3 kg m^2: kd h / I < 2).
-KP = [200.0, 200.0, 100.0, 100.0, 10.0, 10.0, 2.0]
-KD = [20.0, 20.0, 10.0, 10.0, 0.5, 0.5, 0.1]
+def _pd_gains():
+    """A plain joint PD, stable at 1 ms on every link: per joint, omega = 30 rad/s and critical
+    damping on the joint's own inertia M_jj at q = 0 (from 0.0015 to 1.4 kg m^2 here; one gain
+    for all joints is unstable on the light ones at this step)."""
+    import mujoco
+    import numpy as np
+
+    import marse_jax as mj
+
+    m = mujoco.MjModel.from_xml_string(mj.to_mjcf(mj.add_human_arm(mj.etsmarse_params(), 75.0)))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    M = np.zeros((7, 7))
+    mujoco.mj_fullM(m, d, M)
+    w = 30.0
+    return (np.diag(M) * w**2).tolist(), (np.diag(M) * 2 * w).tolist()
+
+
+KP, KD = _pd_gains()
 
 
 def ours(B, steps, dtype, reps, backend="native"):
