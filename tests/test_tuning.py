@@ -26,7 +26,9 @@ def test_loss_gradient_matches_central_differences():
     cfg = C.validate_tuning({"scenario": {"duration": 0.03}, "train": {"seeds": 2}})
     sc = L.make_scenario(cfg)
     robot = sc.robot._replace(backlash=jnp.zeros(7), torque_limit=jnp.full(7, jnp.inf))
-    sc = sc._replace(robot=robot, loop=sc.loop._replace(friction_smooth=0.05))
+    # Start 0.5 rad off the reference (q0 = 0): on the reference every gain's gradient over 30 ms
+    # is tiny (K_i's ~1e-6), and a finite difference of it measures rounding, not the derivative.
+    sc = sc._replace(robot=robot, loop=sc.loop._replace(friction_smooth=0.05), q0=jnp.zeros(7))
     _, table = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))
     base = mj.make_gains(**table)
     theta = L.to_theta(base, cfg["train"]["tune"], per_joint=True)

@@ -41,6 +41,7 @@ class Scenario(NamedTuple):
     friction_scale: tuple
     weights: tuple  # (ise, effort, chattering, workspace)
     risk_fraction: float
+    q0: object = None  # initial joint angles; None: at rest on the reference's first pose
 
 
 def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
@@ -106,7 +107,7 @@ def draw(key, n: int, sc: Scenario):
 def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=False):
     """(cost, diverged, trajectory) of one rollout. ``phi``: boundary-layer width (tanh sign)."""
     opts = sc.options._replace(sign="exact") if exact_sign else sc.options._replace(sign="tanh", phi=phi)
-    q0 = sc.reference(jnp.asarray(0.0, plant.mass.dtype))[0]  # at rest on the reference's first pose
+    q0 = sc.reference(jnp.asarray(0.0, plant.mass.dtype))[0] if sc.q0 is None else sc.q0
     tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts, q0=q0)
     w_ise, w_u, w_tv, w_ws = sc.weights
     ise = jnp.mean(jnp.sum(tr.e**2, axis=1))
