@@ -27,3 +27,6 @@ paper: $(VENV)/.installed
 bench: $(VENV)/.installed
 	taskset -c 0 $(PY) benchmarks/plant.py --json results/bench/plant_cpu1core.json
 	$(PY) benchmarks/fractional.py --json results/bench/fractional_cpu.json
+	$(PY) benchmarks/suite.py --batches 1 --json results/bench/suite_cpu_b1.json
+	$(PY) benchmarks/suite.py --batches 16 256 1024 --skip mjx ours-mjx numpy --json results/bench/suite_cpu_batch.json
+	taskset -c 0 $(PY) benchmarks/grad.py --seeds 1 --horizons 1 5 10 --checkpoint 0 100 --reps 1 --json results/bench/grad_cpu1core.json

@@ -10,10 +10,11 @@ One arm-step = one 1 kHz control period of the 7-DOF arm with one RK4 plant step
   * mujoco-c: the same arm with MuJoCo position actuators (the same PD in C), mujoco.rollout on all
     CPU threads, open-loop reference as ctrl;
   * numpy: a plain Python loop over mj_step with the PD in NumPy (batch run one after another).
-Compile time is reported apart (first call minus a warm call). Roofline: XLA's cost analysis of
-our compiled rollout (FLOPs and bytes accessed per arm-step) against the device's peak numbers
-given with --peak-flops / --peak-bw (defaults: an H200's FP32 67 TFLOP/s and 4.8 TB/s when a GPU
-is found, else none).
+Compile time is reported apart (first call minus a warm call). Roofline: FLOPs per arm-step from
+XLA's cost analysis of our compiled rollout (see ours()), bytes per arm-step = the GL history read
+(7 x L x itemsize, 28 KB at L = 1000 in float32), against the device's peak numbers given with
+--peak-flops / --peak-bw (defaults: an H200's FP32 67 TFLOP/s and 4.8 TB/s when a GPU is found,
+else none).
 """
 from __future__ import annotations
 
@@ -87,7 +88,14 @@ def ours(B, steps, dtype, reps, backend="native"):
     try:
         ca = f.lower(keys).compile().cost_analysis()
         ca = ca[0] if isinstance(ca, list) else ca
-        cost = {"flops": float(ca.get("flops", 0)) / (B * steps), "bytes": float(ca.get("bytes accessed", 0)) / (B * steps)}
+        # XLA's cost analysis counts a scan body once (checked: a 100- and a 1000-step scan report the
+        # same FLOPs), so flops / B is one closed-loop step of one rollout (the RK4 stage scan inside
+        # it is counted once too: the plant part is undercounted 4x, the GL part is exact).
+        # Bytes: the history every step must read, 7 joints x L samples (the weight tables are
+        # shared by the batch); XLA's "bytes accessed" counts every operand of every op, caches ignored.
+        L = int(round(opts.memory_s / cfg.h))
+        cost = {"flops": float(ca.get("flops", 0)) / B, "bytes": 7 * L * jnp.dtype(dtype).itemsize,
+                "xla_bytes_accessed": float(ca.get("bytes accessed", 0)) / B}
     except Exception:  # noqa: BLE001
         pass
     return comp, B * steps / t, cost
