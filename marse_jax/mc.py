@@ -157,7 +157,6 @@ def run(setup: Setup, n: int, seed: int, ranges: dict, chunk_per_device: int, pr
     wall = time.perf_counter() - t0
     res = jax.tree.map(lambda *xs: np.concatenate(xs), *results)
     draws = jax.tree.map(np.asarray, sample_draws(seed, np.arange(n), ranges, dtype))
-    run_s = wall - t_compile if n_chunks > 1 else wall
     timing = {"wall_s": wall, "first_chunk_s (includes compile)": t_compile, "chunks": n_chunks, "chunk": C, "devices": n_dev,
               "draws_per_s_after_first_chunk": (n - C) / (wall - t_compile) if n_chunks > 1 else None}
     return res, draws, timing

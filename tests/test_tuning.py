@@ -141,7 +141,6 @@ def test_tuner_recovers_lqr_gains_on_a_toy_plant():
 def test_a_step_with_nan_or_divergence_is_rejected_not_applied():
     base = mj.make_gains(**TOY_INIT)
     good = _lqr_toy(base)
-    calls = {"n": 0}
 
     def flaky(theta, key, phi):
         (v, aux), g = good(theta, key, phi)
