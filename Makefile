@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: main test test-slow bench paper
+.PHONY: main test test-slow bench paper demo
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,9 @@ test: $(VENV)/.installed
 
 test-slow: $(VENV)/.installed
 	$(PY) -m pytest -m slow
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/marse-demo --out results/demo
 
 paper: $(VENV)/.installed
 	$(VENV)/bin/marse-reproduce --out results/paper

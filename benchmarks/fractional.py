@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 
 import jax
@@ -22,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from marse_jax import fractional as fr
+from tuning.config import atomic_write
 
 MUS = (1.5, -1.5, 2.5)
 
@@ -94,10 +94,7 @@ def main(argv=None):
                   f" | rel diff {r['max_rel_diff_blocked_vs_streaming']:.1e}", flush=True)
             rows.append({"batch": batch, "L": L, "steps": n, **r})
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json + ".tmp", "w") as f:
-            json.dump({"device": str(dev), "dtype": jnp.dtype(dtype).name, "block": args.block, "rows": rows}, f, indent=1)
-        os.replace(args.json + ".tmp", args.json)
+        atomic_write(args.json, json.dumps({"device": str(dev), "dtype": jnp.dtype(dtype).name, "block": args.block, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

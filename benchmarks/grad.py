@@ -19,6 +19,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from tuning.config import atomic_write  # noqa: E402
+
 
 def _time(fn, *args, reps=3):
     import jax
@@ -93,9 +95,7 @@ def main(argv=None):
     out = {"device": f"{dev.device_kind} ({dev.platform})", "host": platform.node(), "jax": jax.__version__,
            "cpu_count": os.cpu_count(), "rows": rows}
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        atomic_write(args.json, json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

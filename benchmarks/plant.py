@@ -22,6 +22,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import marse_jax as mj  # noqa: E402
+from tuning.config import atomic_write  # noqa: E402
 
 
 def bench_ours(params, batch, n_steps, method, dtype, repeats=3):
@@ -102,12 +103,8 @@ def main(argv=None):
         print(line, flush=True)
         rows.append(row)
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         meta = {"jax": jax.__version__, "device": str(jax.devices()[0]), "cores": cores, "method": args.method}
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"meta": meta, "rows": rows}, f, indent=1)
-        os.replace(tmp, args.json)
+        atomic_write(args.json, json.dumps({"meta": meta, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

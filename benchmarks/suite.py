@@ -26,6 +26,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from tuning.config import atomic_write  # noqa: E402
+
 
 def _bench(fn, *args, reps=3):
     import jax
@@ -241,9 +243,7 @@ def main(argv=None):
     out = {"device": f"{dev.device_kind} ({dev.platform})", "dtype": args.dtype, "steps": args.steps, "cpu_threads": os.cpu_count(),
            "numpy_loop_steps_per_s": np_rate, "peak_flops": peak_flops, "peak_bw": peak_bw, "rows": rows}
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        atomic_write(args.json, json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":
