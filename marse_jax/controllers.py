@@ -168,10 +168,9 @@ class Controller(NamedTuple):
 
 class FractionalState(NamedTuple):
     gl: fr.GLStream  # history of e, (7, L)
-    table: jax.Array  # (7, 3, 2L): per joint, rows D^mu (FPID), D^-mu (FPID), D^{mu_s + 1}
-    head: jax.Array  # (7, 3): h^-nu_j w_0 -- the weight of the newest sample in each operator
-    surf_table: jax.Array  # (7, 1, 2L): D^{mu_s} for the surface
-    surf_head: jax.Array  # (7, 1)
+    table: jax.Array  # (7, 4, 2L): per joint, rows D^mu (FPID), D^-mu (FPID), D^{mu_s + 1}, D^{mu_s}
+    #                   (the surface), lag-0 weight zeroed (fractional.gl_stream_past)
+    head: jax.Array  # (7, 4): h^-nu_j w_0 -- the weight of the newest sample in each operator
     integral: jax.Array  # (7,) int_0^t e^2 sign(e) dt (eq 6)
     taylor: jax.Array  # (7, 2) e(0), de/dt(0) for the Caputo form (zeros when unused)
     cum: jax.Array  # (7, 4, L, 2) cumulative sums of w and r w per operator (Caputo correction)
@@ -191,17 +190,15 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
     mu = gains.mu
     mus = _surface_mu(gains, options)
     orders = jnp.stack([mu, -mu, mus + 1.0, mus], axis=-1)  # (7, 4)
-    tables = jax.vmap(lambda o: fr.gl_stream_table(o, h, L, dtype=dt))(orders)  # (7, 4, 2L)
+    tables = jax.vmap(lambda o: fr.gl_stream_table(o, h, L, dtype=dt, newest=False))(orders)  # (7, 4, 2L)
     heads = jnp.asarray(h, dt) ** (-orders)
     w = jax.vmap(lambda o: fr.gl_weights(o, L, dtype=dt))(orders) * heads[..., None]  # (7, 4, L)
     r = jnp.arange(L, dtype=dt)
     cum = jnp.stack([jnp.cumsum(w, -1), jnp.cumsum(r * w, -1)], -1)
     return FractionalState(
         gl=fr.gl_stream_init((N_JOINTS,), L, dt),
-        table=tables[:, :3],
-        head=heads[:, :3],
-        surf_table=tables[:, 3:],
-        surf_head=heads[:, 3:],
+        table=tables,
+        head=heads,
         integral=jnp.zeros(N_JOINTS, dt),
         taylor=jnp.stack([e0, ed0], -1),
         cum=cum,
@@ -211,8 +208,8 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
 def _history_parts(st: FractionalState, h, options: ControlOptions):
     """GL sums of the history before the newest sample: (7, 3) for [D^mu, D^-mu, D^{mu_s+1}]
     and (7,) for D^{mu_s}; the newest sample enters as head * e."""
-    hist_main = jax.vmap(lambda hist, tab: _peek_zero(hist, st.gl.count, tab))(st.gl.history, st.table)
-    hist_surf = jax.vmap(lambda hist, tab: _peek_zero(hist, st.gl.count, tab))(st.gl.history, st.surf_table)
+    past = fr.gl_stream_past(st.gl, st.table)  # (7, 4): one read of the history for all four
+    hist_main, hist_surf = past[:, :3], past[:, 3:]
     if options.fractional == "caputo":
         # Caputo form: GL applied to e - p, p(t) = e(0) + de/dt(0) t (first-order Taylor part; for
         # D^{mu+1} the e_dd(0) t^2/2 term is not removed, e_dd(0) being unknown). The GL sum of p
@@ -228,10 +225,6 @@ def _history_parts(st: FractionalState, h, options: ControlOptions):
         hist_main = hist_main - corr[:, :3] * jnp.array([1.0, 0.0, 1.0], hist_main.dtype)
         hist_surf = hist_surf - corr[:, 3:]
     return hist_main, hist_surf[:, 0]
-
-
-def _peek_zero(hist, count, table):
-    return fr.gl_stream_peek(fr.GLStream(hist, count), jnp.zeros((), hist.dtype), table)[0]
 
 
 def fractional_update(st: FractionalState, e, h) -> FractionalState:
@@ -251,7 +244,7 @@ def _fpid_affine(st, gains, hist):
 
 def _surface(st, gains, ctx, options, hist_surf):
     """s of eq (6) at the context's error: de/dt + alpha D^mu e + lambda int e^2 sign(e)."""
-    d_mu = hist_surf + st.surf_head[:, 0] * ctx.e
+    d_mu = hist_surf + st.head[:, 3] * ctx.e
     return ctx.ed + gains.alpha * d_mu + gains.lam * st.integral
 
 

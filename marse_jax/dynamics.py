@@ -239,11 +239,16 @@ def inverse_dynamics(params: ArmParams, q, qd, qdd):
 
     Reverse mode saves only the inputs and takes the VJP of the recursion in the backward pass
     (see _id_bwd)."""
-    return _inverse_dynamics(params, q, qd, qdd)
+    return _id_primal(params, q, qd, qdd)
+
+
+def _id_primal(params, q, qd, qdd):
+    M, b = dynamics_terms(params, q, qd)
+    return M @ qdd + b
 
 
 def _id_fwd(params, q, qd, qdd):
-    return _inverse_dynamics(params, q, qd, qdd), (params, q, qd, qdd)
+    return _id_primal(params, q, qd, qdd), (params, q, qd, qdd)
 
 
 def _id_bwd(res, g):

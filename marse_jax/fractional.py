@@ -83,14 +83,17 @@ class GLStream(NamedTuple):
     count: jax.Array  # () int32: samples pushed so far
 
 
-def gl_stream_table(mus, h, L: int, dtype=jnp.float64):
+def gl_stream_table(mus, h, L: int, dtype=jnp.float64, newest: bool = True):
     """Scaled, reversed and doubled weights for :func:`gl_stream_step`, shape (n_orders, 2L).
 
     Row j holds h^-mu_j w(mu_j) reversed twice over, so that the weights aligned with a ring
-    buffer at any position are one contiguous slice.
+    buffer at any position are one contiguous slice. ``newest=False`` zeroes the lag-0 weight:
+    the table of :func:`gl_stream_past`.
     """
     mus = jnp.atleast_1d(jnp.asarray(mus, dtype))
     w = gl_weights(mus, L, dtype=dtype) * jnp.asarray(h, dtype) ** (-mus[:, None])
+    if not newest:
+        w = w.at[:, 0].set(0.0)
     rev = w[:, ::-1]
     return jnp.concatenate([rev, rev], axis=-1)
 
@@ -113,6 +116,20 @@ def gl_stream_peek(state: GLStream, x, table):
     hist = gl_stream_push(state.history, state.count, x)
     coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=1)  # (n, L)
     return jnp.einsum("...l,nl->...n", hist, coeff), hist
+
+
+def gl_stream_past(state: GLStream, table):
+    """The GL sums over lags 1..L-1 at the step the next sample would be pushed (the newest
+    sample's term, h^-mu x, left out): shape S + (n,), from a ``newest=False`` table of shape
+    S' + (n, 2L) that broadcasts against S (one row set per signal component, or shared).
+
+    Reads the ring buffer in place: the slot the next sample will overwrite holds the sample L
+    steps back, which the zeroed lag-0 weight removes, so no copy of the history is made.
+    """
+    L = state.history.shape[-1]
+    m = state.count % L
+    coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=-1)  # S' + (n, L)
+    return jnp.einsum("...l,...nl->...n", state.history, coeff)
 
 
 def gl_stream_step(state: GLStream, x, table):

@@ -177,7 +177,11 @@ def rollout(
         j_div = jnp.where(new_div, joint, j_div)
         div = div | bad
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(div, b, a), new, old)
-        q1, v1, y1, st1 = keep((q1, v1, y1, st1), (q, v, y, st))
+        # Only the plant state is frozen. The controller state is not: it stays finite (it is
+        # updated from the last finite state), and a select over it would copy its constant
+        # weight tables every step and give them the batch axis under vmap (measured: 2.4e4 ->
+        # see benchmarks/suite.py; the tables are 7 x 4 x 2L numbers).
+        q1, v1, y1 = keep((q1, v1, y1), (q, v, y))
         # Once diverged, report the frozen last finite state (no torque, no surface).
         r = out[3]
         frozen = (t_now, q, v, r, r - q, jnp.zeros_like(q), jnp.zeros_like(q))

@@ -78,6 +78,25 @@ def test_streaming_equals_offline():
         np.testing.assert_allclose(out[..., j], ref, rtol=1e-10, atol=1e-12 * float(jnp.abs(ref).max()))
 
 
+def test_past_sum_plus_newest_equals_offline():
+    # gl_stream_past (lags 1..L-1, ring buffer read in place, per-joint tables) + h^-mu x_k is D^mu x
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(300, 7)))
+    h, L = 1e-3, 64
+    mus = jnp.asarray(rng.uniform(-1.9, 2.9, size=(7, 2)))  # two orders per joint, all different
+    table = jax.vmap(lambda m: fr.gl_stream_table(m, h, L, newest=False))(mus)  # (7, 2, 2L)
+
+    def body(s, xk):
+        y = fr.gl_stream_past(s, table) + h ** (-mus) * xk[:, None]
+        return fr.GLStream(fr.gl_stream_push(s.history, s.count, xk), s.count + 1), y
+
+    _, out = jax.lax.scan(body, fr.gl_stream_init((7,), L), x)  # (300, 7, 2)
+    for j in range(7):
+        for n in range(2):
+            ref = fr.gl_derivative(x[:, j], mus[j, n], h, memory=L, method="toeplitz")
+            np.testing.assert_allclose(out[:, j, n], ref, rtol=1e-10, atol=1e-12 * float(jnp.abs(ref).max()))
+
+
 @pytest.mark.parametrize("block", [8, 50, 200])
 def test_blocked_equals_direct(block):
     rng = np.random.default_rng(3)
