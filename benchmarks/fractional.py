@@ -68,6 +68,9 @@ def bench(batch, L, n_steps, block, dtype):
 
 
 def main(argv=None):
+    from marse_jax.sharding import cpu_codegen_flags
+
+    cpu_codegen_flags()  # see marse_jax/sharding.py: XLA:CPU codegen setting, set by the command
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 64])
     ap.add_argument("--L", type=int, nargs="+", default=[100, 1000, 10_000])

@@ -43,6 +43,9 @@ def _mem(compiled):
 
 
 def main(argv=None):
+    from marse_jax.sharding import cpu_codegen_flags
+
+    cpu_codegen_flags()  # see marse_jax/sharding.py: XLA:CPU codegen setting, set by the command
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--horizons", type=float, nargs="+", default=[1.0, 5.0, 10.0])

@@ -77,6 +77,9 @@ def bench_mujoco(params, batch, n_steps, integrator, nthread, repeats=3):
 
 
 def main(argv=None):
+    from marse_jax.sharding import cpu_codegen_flags
+
+    cpu_codegen_flags()  # see marse_jax/sharding.py: XLA:CPU codegen setting, set by the command
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=2000, help="scan length per rollout")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 1024])

@@ -61,7 +61,7 @@ def _pd_gains():
     return (np.diag(M) * w**2).tolist(), (np.diag(M) * 2 * w).tolist()
 
 
-KP, KD = _pd_gains()
+KP = KD = None  # set in main() (after the XLA flags): _pd_gains()
 
 
 def ours(B, steps, dtype, reps, backend="native"):
@@ -186,6 +186,11 @@ def numpy_loop(steps):
 
 
 def main(argv=None):
+    from marse_jax.sharding import cpu_codegen_flags
+
+    cpu_codegen_flags()  # see marse_jax/sharding.py: XLA:CPU codegen setting, set by the command
+    global KP, KD
+    KP, KD = _pd_gains()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 1024])
     ap.add_argument("--steps", type=int, default=200)

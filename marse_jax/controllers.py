@@ -168,8 +168,9 @@ class Controller(NamedTuple):
 
 class FractionalState(NamedTuple):
     gl: fr.GLStream  # history of e, (7, L)
-    table: jax.Array  # (7, 4, 2L): per joint, rows D^mu (FPID), D^-mu (FPID), D^{mu_s + 1}, D^{mu_s}
-    #                   (the surface), lag-0 weight zeroed (fractional.gl_stream_past)
+    orders: jax.Array  # (7, 4): per joint, D^mu (FPID), D^-mu (FPID), D^{mu_s + 1}, D^{mu_s} (the surface)
+    table: jax.Array  # (7, 4, 2L): their stream weights, lag-0 weight zeroed (fractional.gl_past_tables)
+    dtable: jax.Array  # (7, 4, 2L): d table / d order (reverse mode of fractional.gl_past)
     head: jax.Array  # (7, 4): h^-nu_j w_0 -- the weight of the newest sample in each operator
     integral: jax.Array  # (7,) int_0^t e^2 sign(e) dt (eq 6)
     taylor: jax.Array  # (7, 2) e(0), de/dt(0) for the Caputo form (zeros when unused)
@@ -190,14 +191,16 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
     mu = gains.mu
     mus = _surface_mu(gains, options)
     orders = jnp.stack([mu, -mu, mus + 1.0, mus], axis=-1)  # (7, 4)
-    tables = jax.vmap(lambda o: fr.gl_stream_table(o, h, L, dtype=dt, newest=False))(orders)  # (7, 4, 2L)
+    tables, dtables = fr.gl_past_tables(orders, h, L, dtype=dt)  # (7, 4, 2L) each
     heads = jnp.asarray(h, dt) ** (-orders)
     w = jax.vmap(lambda o: fr.gl_weights(o, L, dtype=dt))(orders) * heads[..., None]  # (7, 4, L)
     r = jnp.arange(L, dtype=dt)
     cum = jnp.stack([jnp.cumsum(w, -1), jnp.cumsum(r * w, -1)], -1)
     return FractionalState(
         gl=fr.gl_stream_init((N_JOINTS,), L, dt),
+        orders=orders,
         table=tables,
+        dtable=dtables,
         head=heads,
         integral=jnp.zeros(N_JOINTS, dt),
         taylor=jnp.stack([e0, ed0], -1),
@@ -208,7 +211,7 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
 def _history_parts(st: FractionalState, h, options: ControlOptions):
     """GL sums of the history before the newest sample: (7, 3) for [D^mu, D^-mu, D^{mu_s+1}]
     and (7,) for D^{mu_s}; the newest sample enters as head * e."""
-    past = fr.gl_stream_past(st.gl, st.table)  # (7, 4): one read of the history for all four
+    past = fr.gl_past(st.gl.history, st.gl.count, st.orders, st.table, st.dtable)  # (7, 4): one read for all four
     hist_main, hist_surf = past[:, :3], past[:, 3:]
     if options.fractional == "caputo":
         # Caputo form: GL applied to e - p, p(t) = e(0) + de/dt(0) t (first-order Taylor part; for

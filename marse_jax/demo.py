@@ -15,6 +15,9 @@ import time
 
 
 def main(argv=None):
+    from .sharding import cpu_codegen_flags
+
+    cpu_codegen_flags()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="results/demo", help="output folder")
     ap.add_argument("--duration", type=float, default=2.0, help="seconds of simulated time (> 0)")

@@ -132,6 +132,54 @@ def gl_stream_past(state: GLStream, table):
     return jnp.einsum("...l,...nl->...n", state.history, coeff)
 
 
+def gl_past_tables(orders, h, L: int, dtype=jnp.float64):
+    """(table, dtable) for :func:`gl_past`: the ``newest=False`` stream tables of ``orders``
+    (any shape S, tables S + (2L,)) and their derivative in the order, both held constant
+    (``stop_gradient``): :func:`gl_past` takes the derivative in the order through ``dtable``."""
+    orders = jnp.asarray(orders, dtype)
+    flat = orders.reshape(-1)
+    tab = lambda o: gl_stream_table(o, h, L, dtype=dtype, newest=False)
+    t, dt = jax.jvp(tab, (flat,), (jnp.ones_like(flat),))  # row j depends on order j only
+    shape = orders.shape + (2 * L,)
+    return jax.lax.stop_gradient(t.reshape(shape)), jax.lax.stop_gradient(dt.reshape(shape))
+
+
+@jax.custom_vjp
+def gl_past(history, count, orders, table, dtable):
+    """:func:`gl_stream_past` of a ring buffer (``history`` S + (L,), ``count``) with the tables
+    of :func:`gl_past_tables` for ``orders`` (shape S' + (n,), S' broadcasting against S), with a
+    reverse rule that keeps reverse mode cheap inside a ``lax.scan``:
+
+    the cotangent of the history is sum_n g_n coeff_n (one pass over the weights) and that of
+    each order is g_n * sum_l history_l dcoeff_n,l, a number computed in the forward pass -- so
+    a step saves only ``count`` and those n numbers, not the L-sample history (plain autodiff
+    saves the history every step and accumulates an S' x n x 2L table cotangent every step).
+    ``table``/``dtable`` get no cotangent (the order's derivative goes to ``orders``)."""
+    return gl_stream_past(GLStream(history, count), table)
+
+
+def _gl_past_fwd(history, count, orders, table, dtable):
+    L = history.shape[-1]
+    m = count % L
+    coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=-1)
+    dcoeff = jax.lax.dynamic_slice_in_dim(dtable, L - 1 - m, L, axis=-1)
+    y = jnp.einsum("...l,...nl->...n", history, coeff)
+    dy = jnp.einsum("...l,...nl->...n", history, dcoeff)
+    return y, (count, dy, table)
+
+
+def _gl_past_bwd(res, g):
+    count, dy, table = res
+    L = table.shape[-1] // 2
+    m = count % L
+    coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=-1)
+    ct_hist = jnp.einsum("...n,...nl->...l", g, coeff)
+    return ct_hist, None, g * dy, None, None
+
+
+gl_past.defvjp(_gl_past_fwd, _gl_past_bwd)
+
+
 def gl_stream_step(state: GLStream, x, table):
     """Push sample ``x`` (shape S); return the new state and D^mu_j x at this step, S + (n,)."""
     out, hist = gl_stream_peek(state, x, table)

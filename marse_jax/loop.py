@@ -165,10 +165,24 @@ def rollout(
         step = _continuous_step
     else:
         step = _sampled_step
-    carry0 = (q, v, q, st, jnp.array(False), jnp.array(jnp.inf, dt), jnp.array(-1))
+    # The controller state's constant leaves (those its update returns unchanged: weight tables,
+    # orders) are closed over by the scan body instead of carried: reverse mode then treats them
+    # as loop invariants (not saved per step) and vmap does not copy them per rollout.
+    leaves, treedef = jax.tree.flatten(st)
+    probe = jax.tree.leaves(controller.update(st, gains, e0, h, options))
+    is_const = [a is b for a, b in zip(leaves, probe)]
+    consts = [a for a, c in zip(leaves, is_const) if c]
+    split = lambda s: [a for a, c in zip(jax.tree.leaves(s), is_const) if not c]
+
+    def merge(dyn):
+        it_c, it_d = iter(consts), iter(dyn)
+        return jax.tree.unflatten(treedef, [next(it_c) if c else next(it_d) for c in is_const])
+
+    carry0 = (q, v, q, split(st), jnp.array(False), jnp.array(jnp.inf, dt), jnp.array(-1))
 
     def body(carry, k):
-        q, v, y, st, div, t_div, j_div = carry
+        q, v, y, dyn, div, t_div, j_div = carry
+        st = merge(dyn)
         (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale)
         bad, joint = _bad(q1, v1, cfg)
         new_div = bad & ~div
@@ -186,7 +200,7 @@ def rollout(
         r = out[3]
         frozen = (t_now, q, v, r, r - q, jnp.zeros_like(q), jnp.zeros_like(q))
         out = keep(out, frozen)
-        return (q1, v1, y1, st1, div, t_div, j_div), out
+        return (q1, v1, y1, split(st1), div, t_div, j_div), out
 
     B = int(cfg.checkpoint_every)
     if B > 0 and n > B:

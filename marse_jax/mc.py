@@ -327,9 +327,10 @@ def main(argv=None):
     except ConfigError as exc:
         print(f"marse-mc: {exc}", file=sys.stderr)
         raise SystemExit(2)
-    from .sharding import use_all_cpu_cores
+    from .sharding import cpu_codegen_flags, use_all_cpu_cores
 
     use_all_cpu_cores()
+    cpu_codegen_flags()
     import jax
 
     if args.dtype == "float64":

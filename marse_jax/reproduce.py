@@ -300,6 +300,9 @@ def claims_readme(docs, duration) -> str:
 
 
 def main(argv=None):
+    from .sharding import cpu_codegen_flags
+
+    cpu_codegen_flags()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
     ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10; the paper gives none)")

@@ -24,6 +24,30 @@ def use_all_cpu_cores(n: int | None = None) -> None:
     os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
 
 
+# XLA:CPU's newer fusion emitters compile the scalar Newton-Euler graphs (and, worse, their
+# reverse-mode transposes) into loop fusions that recompute shared subexpressions: measured on one
+# core, float64, benchmarks/grad.py at 1 s: value_and_grad 0.66 s with them, 0.35 s without;
+# one Euler plant step's VJP 282 us vs 23 us; the closed-loop forward step 16.2 us vs 13.3 us.
+# NOTES section 6 saw the same for MJX. A process-wide XLA setting, so it is set by the commands
+# (CLIs, benchmarks, the test suite), never when the library is imported.
+CPU_CODEGEN_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def cpu_codegen_flags() -> bool:
+    """Add :data:`CPU_CODEGEN_FLAGS` to XLA_FLAGS (before the first JAX computation) unless
+    XLA_FLAGS already names them; returns False (and changes nothing) once a backend is up."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return False
+    flags = os.environ.get("XLA_FLAGS", "")
+    for f in CPU_CODEGEN_FLAGS:
+        if f.split("=")[0] not in flags:
+            flags = f"{flags} {f}".strip()
+    os.environ["XLA_FLAGS"] = flags
+    return True
+
+
 def batch_mesh(devices=None) -> Mesh:
     import numpy as np
 

@@ -303,9 +303,10 @@ def report_markdown(cfg, hist, evals, timing, args, baseline=None):
 
 def main(argv=None):
     args = _parse(argv)
-    from marse_jax.sharding import use_all_cpu_cores
+    from marse_jax.sharding import cpu_codegen_flags, use_all_cpu_cores
 
     use_all_cpu_cores()  # before JAX starts: one host device per core, the batch is split over them
+    cpu_codegen_flags()
     from tuning.config import ConfigError
 
     try:

@@ -1,0 +1,4 @@
+pip install --target /tmp/py --no-deps -q .wheels/*.whl 2>&1 | tail -2
+export PYTHONPATH=/tmp/py:.
+python -c "import mujoco; from mujoco import mjx; print('mujoco', mujoco.__version__, 'mjx ok')" 2>&1 | tail -3
+python -c "import jax; print(jax.__version__, jax.devices())"
