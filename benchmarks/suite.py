@@ -13,8 +13,8 @@ One arm-step = one 1 kHz control period of the 7-DOF arm with one RK4 plant step
 Compile time is reported apart (first call minus a warm call). Roofline: FLOPs per arm-step from
 XLA's cost analysis of our compiled rollout (see ours()), bytes per arm-step = the GL history read
 (7 x L x itemsize, 28 KB at L = 1000 in float32), against the device's peak numbers given with
---peak-flops / --peak-bw (defaults: an H200's FP32 67 TFLOP/s and 4.8 TB/s when a GPU is found,
-else none).
+--peak-flops / --peak-bw (defaults when a GPU is found: FP32 67 TFLOP/s, and 3.35 TB/s on an H100
+or 4.8 TB/s otherwise (H200); none on a CPU).
 """
 from __future__ import annotations
 
@@ -209,8 +209,9 @@ def main(argv=None):
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     dev = jax.devices()[0]
     gpu = dev.platform == "gpu"
+    # Datasheet peaks (SXM): FP32 67 TFLOP/s on both; HBM 3.35 TB/s on an H100, 4.8 TB/s on an H200.
     peak_flops = args.peak_flops or (67e12 if gpu else None)
-    peak_bw = args.peak_bw or (4.8e12 if gpu else None)
+    peak_bw = args.peak_bw or ((3.35e12 if "H100" in dev.device_kind else 4.8e12) if gpu else None)
     print(f"device {dev.device_kind} ({dev.platform}), {args.dtype}, {args.steps} arm-steps per rollout, {os.cpu_count()} CPU threads")
     print(f"{'batch':>7} | {'ours':>10} {'(compile)':>9} | {'ours-mjx':>10} {'(compile)':>9} | {'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} | roofline")
     rows = []

@@ -35,11 +35,15 @@ CPU_CODEGEN_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 
 def cpu_codegen_flags() -> bool:
     """Add :data:`CPU_CODEGEN_FLAGS` to XLA_FLAGS (before the first JAX computation) unless
-    XLA_FLAGS already names them; returns False (and changes nothing) once a backend is up."""
+    XLA_FLAGS already names them; returns False (and changes nothing) once a backend is up, or
+    on a jaxlib whose XLA no longer has the flag (0.11: the GPU machine's)."""
+    import jaxlib
     from jax._src import xla_bridge
 
     if xla_bridge.backends_are_initialized():
         return False
+    if tuple(int(x) for x in jaxlib.__version__.split(".")[:2]) >= (0, 11):
+        return False  # the XLA of jaxlib 0.11 has no such flag (an unknown XLA flag is fatal)
     flags = os.environ.get("XLA_FLAGS", "")
     for f in CPU_CODEGEN_FLAGS:
         if f.split("=")[0] not in flags:
