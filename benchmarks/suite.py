@@ -2,7 +2,8 @@
 
     python benchmarks/suite.py [--batches 1 16 256 ...] [--steps 200] [--dtype float32] [--json FILE]
 
-One arm-step = one 1 kHz control period of the 7-DOF arm with one RK4 plant step.
+One arm-step = one 1 kHz control period of the 7-DOF arm with one plant step (RK4, or semi-implicit
+Euler with --integrator euler: MuJoCo's default; every column then uses it).
   * ours: marse_jax.rollout, NCFPIDSMC, sampled-data loop, GL memory L = 1000 samples (1 s),
     vmapped over the batch (noise seeds), on the default JAX device;
   * ours-mjx: the same rollout with backend="mjx" (the plant stepped by mjx.step);
@@ -62,9 +63,10 @@ def _pd_gains():
 
 
 KP = KD = None  # set in main() (after the XLA flags): _pd_gains()
+MJ_INTEGRATOR = "RK4"  # MuJoCo's name for --integrator (set in main)
 
 
-def ours(B, steps, dtype, reps, backend="native"):
+def ours(B, steps, dtype, reps, backend="native", integrator="rk4"):
     import jax
     import jax.numpy as jnp
 
@@ -74,7 +76,7 @@ def ours(B, steps, dtype, reps, backend="native"):
     p = jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x,
                      mj.add_human_arm(mj.etsmarse_params(), 75.0))
     g = mj.make_gains(dtype=dtype, kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
-    cfg = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5)
+    cfg = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5, integrator=integrator)
     opts = mj.ControlOptions(memory_s=1.0)
     ref = RF.hand_to_mouth()
     ctrl = mj.get_controller("NCFPIDSMC")
@@ -106,7 +108,7 @@ def ours(B, steps, dtype, reps, backend="native"):
 def _model_xml(actuators: bool):
     import marse_jax as mj
 
-    xml = mj.to_mjcf(mj.add_human_arm(mj.etsmarse_params(), 75.0), timestep=1e-3, integrator="RK4")
+    xml = mj.to_mjcf(mj.add_human_arm(mj.etsmarse_params(), 75.0), timestep=1e-3, integrator=MJ_INTEGRATOR)
     if actuators:
         # The MJCF's motors (ctrl 0..6, left at zero) plus position servos with damping (ctrl 7..13).
         acts = "".join(f'<position joint="j{i + 1}" kp="{KP[i]}" kv="{KD[i]}"/>' for i in range(7))
@@ -189,7 +191,7 @@ def main(argv=None):
     from marse_jax.sharding import cpu_codegen_flags
 
     cpu_codegen_flags()  # see marse_jax/sharding.py: XLA:CPU codegen setting, set by the command
-    global KP, KD
+    global KP, KD, MJ_INTEGRATOR
     KP, KD = _pd_gains()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 1024])
@@ -197,10 +199,12 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx mjx mujoco numpy")
+    ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"], help="plant step of ours (and of MuJoCo, MJX)")
     ap.add_argument("--peak-flops", type=float)
     ap.add_argument("--peak-bw", type=float)
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    MJ_INTEGRATOR = {"rk4": "RK4", "euler": "Euler"}[args.integrator]
     import jax
     import jax.numpy as jnp
 
@@ -219,14 +223,14 @@ def main(argv=None):
     for B in args.batches:
         row = {"batch": B}
         if "ours" not in args.skip:
-            c, r, cost = ours(B, args.steps, dtype, args.reps)
+            c, r, cost = ours(B, args.steps, dtype, args.reps, integrator=args.integrator)
             row.update(ours_steps_per_s=r, ours_compile_s=c, ours_cost_per_step=cost)
             if cost and peak_flops and peak_bw:
                 bound = min(peak_flops / max(cost["flops"], 1e-30), peak_bw / max(cost["bytes"], 1e-30))
                 row["roofline_steps_per_s"] = bound
                 row["roofline_fraction"] = r / bound
         if "ours-mjx" not in args.skip:
-            c, r, _ = ours(B, args.steps, dtype, args.reps, backend="mjx")
+            c, r, _ = ours(B, args.steps, dtype, args.reps, backend="mjx", integrator=args.integrator)
             row.update(ours_mjx_steps_per_s=r, ours_mjx_compile_s=c)
         if "mjx" not in args.skip:
             c, r = mjx_pd(B, args.steps, dtype, args.reps)

@@ -97,6 +97,34 @@ def test_past_sum_plus_newest_equals_offline():
             np.testing.assert_allclose(out[:, j, n], ref, rtol=1e-10, atol=1e-12 * float(jnp.abs(ref).max()))
 
 
+def test_gl_past_reverse_rule_equals_autodiff():
+    # gl_past's custom VJP (order derivative through dtable, history cotangent through the table)
+    # against plain autodiff of gl_stream_past with the table built from the orders, over a scan
+    # whose pushed samples depend on the outputs (so history cotangents chain across steps).
+    rng = np.random.default_rng(4)
+    h, L, n = 1e-3, 40, 90
+    x = jnp.asarray(rng.normal(size=(n, 7)))
+    orders0 = jnp.asarray(rng.uniform(-1.5, 2.5, size=(7, 3)))
+
+    def run(orders, custom):
+        table, dtable = fr.gl_past_tables(orders, h, L)
+        if not custom:
+            table = jax.vmap(jax.vmap(lambda o: fr.gl_stream_table(o, h, L, newest=False)[0]))(orders)
+
+        def body(s, xk):
+            y = fr.gl_past(s.history, s.count, orders, table, dtable) if custom else fr.gl_stream_past(s, table)
+            e = xk + 1e-4 * jnp.tanh(y).sum(-1)
+            return fr.GLStream(fr.gl_stream_push(s.history, s.count, e), s.count + 1), y
+
+        _, ys = jax.lax.scan(body, fr.gl_stream_init((7,), L), x)
+        return jnp.sum(jnp.sin(1e-3 * ys))
+
+    np.testing.assert_allclose(run(orders0, True), run(orders0, False), rtol=1e-12)
+    g_custom = jax.grad(run)(orders0, True)
+    g_auto = jax.grad(run)(orders0, False)
+    np.testing.assert_allclose(g_custom, g_auto, rtol=1e-9, atol=1e-12 * float(jnp.abs(g_auto).max()))
+
+
 @pytest.mark.parametrize("block", [8, 50, 200])
 def test_blocked_equals_direct(block):
     rng = np.random.default_rng(3)
