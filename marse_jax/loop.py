@@ -192,9 +192,8 @@ def rollout(
         div = div | bad
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(div, b, a), new, old)
         # Only the plant state is frozen. The controller state is not: it stays finite (it is
-        # updated from the last finite state), and a select over it would copy its constant
-        # weight tables every step and give them the batch axis under vmap (measured: 2.4e4 ->
-        # see benchmarks/suite.py; the tables are 7 x 4 x 2L numbers).
+        # updated from the last finite state), and a select over it would touch every leaf every
+        # step and, under vmap, give the batch axis to whatever it selects.
         q1, v1, y1 = keep((q1, v1, y1), (q, v, y))
         # Once diverged, report the frozen last finite state (no torque, no surface).
         r = out[3]
