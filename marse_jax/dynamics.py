@@ -243,6 +243,9 @@ def inverse_dynamics(params: ArmParams, q, qd, qdd):
 
 
 def _id_primal(params, q, qd, qdd):
+    # M qdd + b rather than one Newton-Euler pass with qdd: when qdd depends on q (as in every
+    # control law), XLA:CPU compiled that pass 5x slower than the bias pass (15.4 vs 3.1 us per
+    # step, float32, one core); M and b from dynamics_terms did not have the problem.
     M, b = dynamics_terms(params, q, qd)
     return M @ qdd + b
 

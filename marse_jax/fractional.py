@@ -103,6 +103,12 @@ def gl_stream_init(shape, L: int, dtype=jnp.float64) -> GLStream:
     return GLStream(jnp.zeros(tuple(shape) + (L,), dtype), jnp.zeros((), jnp.int32))
 
 
+def _aligned(table, count, L: int):
+    """The weights of a doubled stream table (last axis 2L) aligned with a ring buffer that has
+    had ``count`` samples pushed: one contiguous slice of length L."""
+    return jax.lax.dynamic_slice_in_dim(table, L - 1 - count % L, L, axis=-1)
+
+
 def gl_stream_push(history, count, x):
     """The ring buffer with sample ``x`` written at position ``count mod L``."""
     L = history.shape[-1]
@@ -111,10 +117,8 @@ def gl_stream_push(history, count, x):
 
 def gl_stream_peek(state: GLStream, x, table):
     """D^mu_j at the step that ``x`` would be pushed, without changing the state: shape S + (n,)."""
-    L = state.history.shape[-1]
-    m = state.count % L
     hist = gl_stream_push(state.history, state.count, x)
-    coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=1)  # (n, L)
+    coeff = _aligned(table, state.count, state.history.shape[-1])  # (n, L)
     return jnp.einsum("...l,nl->...n", hist, coeff), hist
 
 
@@ -126,9 +130,7 @@ def gl_stream_past(state: GLStream, table):
     Reads the ring buffer in place: the slot the next sample will overwrite holds the sample L
     steps back, which the zeroed lag-0 weight removes, so no copy of the history is made.
     """
-    L = state.history.shape[-1]
-    m = state.count % L
-    coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=-1)  # S' + (n, L)
+    coeff = _aligned(table, state.count, state.history.shape[-1])  # S' + (n, L)
     return jnp.einsum("...l,...nl->...n", state.history, coeff)
 
 
@@ -160,9 +162,7 @@ def gl_past(history, count, orders, table, dtable):
 
 def _gl_past_fwd(history, count, orders, table, dtable):
     L = history.shape[-1]
-    m = count % L
-    coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=-1)
-    dcoeff = jax.lax.dynamic_slice_in_dim(dtable, L - 1 - m, L, axis=-1)
+    coeff, dcoeff = _aligned(table, count, L), _aligned(dtable, count, L)
     y = jnp.einsum("...l,...nl->...n", history, coeff)
     dy = jnp.einsum("...l,...nl->...n", history, dcoeff)
     return y, (count, dy, table)
@@ -170,9 +170,7 @@ def _gl_past_fwd(history, count, orders, table, dtable):
 
 def _gl_past_bwd(res, g):
     count, dy, table = res
-    L = table.shape[-1] // 2
-    m = count % L
-    coeff = jax.lax.dynamic_slice_in_dim(table, L - 1 - m, L, axis=-1)
+    coeff = _aligned(table, count, table.shape[-1] // 2)
     ct_hist = jnp.einsum("...n,...nl->...l", g, coeff)
     return ct_hist, None, g * dy, None, None
 

@@ -17,7 +17,7 @@ error):
   held, and the plant is integrated with RK4 at ``control_rate * substeps``.
 
 A step whose state is not finite, or whose |q| or |qd| exceeds the divergence bounds, marks the
-rollout as diverged (time and joint recorded); the state is then frozen, so outputs stay finite.
+rollout as diverged (time and joint recorded); the plant state is then frozen, so outputs stay finite.
 """
 from __future__ import annotations
 
