@@ -85,6 +85,7 @@ class ControlOptions(NamedTuple):
     fractional: str = "gl"  # "gl" (Riemann-Liouville, zero history) or "caputo" (eq 35 on e - Taylor)
     memory_s: float = 1.0  # GL short memory, seconds (L = memory_s / h samples)
     model_friction: bool = True  # (d) u_eq includes the nominal friction F (eq 10's X F term)
+    gl_block: int = 0  # GL sums: 0 = one ring-buffer sum per step; b > 0 = in blocks of b steps (FFT far part)
 
     def validate(self) -> "ControlOptions":
         if self.eq8 not in ("paper", "derivative"):
@@ -97,6 +98,8 @@ class ControlOptions(NamedTuple):
             raise ValueError(f"ControlOptions.fractional = {self.fractional!r}; use 'gl' or 'caputo'")
         if not self.memory_s > 0:
             raise ValueError(f"ControlOptions.memory_s = {self.memory_s}; give a memory > 0 s")
+        if not isinstance(self.gl_block, int) or isinstance(self.gl_block, bool) or self.gl_block < 0:
+            raise ValueError(f"ControlOptions.gl_block = {self.gl_block!r}; give 0 (per-step sums) or a block of b >= 1 steps")
         return self
 
 
@@ -161,16 +164,19 @@ class Controller(NamedTuple):
     init: Callable
     law: Callable
     update: Callable
+    # flush(state, gains, h, options) -> state: called by the loop after every
+    # ControlOptions.gl_block steps when > 0 (None: the controller keeps no blocked history)
+    flush: Callable | None = None
 
 
 # ---- the fractional state shared by the paper's controllers -----------------------------------------
 
 
 class FractionalState(NamedTuple):
-    gl: fr.GLStream  # history of e, (7, L)
+    gl: fr.GLStream | fr.GLBlocks  # history of e, (7, L) ring buffer, or in blocks (ControlOptions.gl_block > 0)
     orders: jax.Array  # (7, 4): per joint, D^mu (FPID), D^-mu (FPID), D^{mu_s + 1}, D^{mu_s} (the surface)
-    table: jax.Array  # (7, 4, 2L): their stream weights, lag-0 weight zeroed (fractional.gl_past_tables)
-    dtable: jax.Array  # (7, 4, 2L): d table / d order (reverse mode of fractional.gl_past)
+    table: jax.Array | None  # (7, 4, 2L): their stream weights, lag-0 weight zeroed (fractional.gl_past_tables); None in blocks
+    dtable: jax.Array | None  # (7, 4, 2L): d table / d order (reverse mode of fractional.gl_past); None in blocks
     head: jax.Array  # (7, 4): h^-nu_j w_0 -- the weight of the newest sample in each operator
     integral: jax.Array  # (7,) int_0^t e^2 sign(e) dt (eq 6)
     taylor: jax.Array  # (7, 2) e(0), de/dt(0) for the Caputo form (zeros when unused)
@@ -191,13 +197,18 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
     mu = gains.mu
     mus = _surface_mu(gains, options)
     orders = jnp.stack([mu, -mu, mus + 1.0, mus], axis=-1)  # (7, 4)
-    tables, dtables = fr.gl_past_tables(orders, h, L, dtype=dt)  # (7, 4, 2L) each
+    if options.gl_block:
+        gl = fr.gl_block_init((N_JOINTS,), orders, h, L, options.gl_block, dt)
+        tables = dtables = None
+    else:
+        gl = fr.gl_stream_init((N_JOINTS,), L, dt)
+        tables, dtables = fr.gl_past_tables(orders, h, L, dtype=dt)  # (7, 4, 2L) each
     heads = jnp.asarray(h, dt) ** (-orders)
     w = jax.vmap(lambda o: fr.gl_weights(o, L, dtype=dt))(orders) * heads[..., None]  # (7, 4, L)
     r = jnp.arange(L, dtype=dt)
     cum = jnp.stack([jnp.cumsum(w, -1), jnp.cumsum(r * w, -1)], -1)
     return FractionalState(
-        gl=fr.gl_stream_init((N_JOINTS,), L, dt),
+        gl=gl,
         orders=orders,
         table=tables,
         dtable=dtables,
@@ -211,7 +222,10 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
 def _history_parts(st: FractionalState, h, options: ControlOptions):
     """GL sums of the history before the newest sample: (7, 3) for [D^mu, D^-mu, D^{mu_s+1}]
     and (7,) for D^{mu_s}; the newest sample enters as head * e."""
-    past = fr.gl_past(st.gl.history, st.gl.count, st.orders, st.table, st.dtable)  # (7, 4): one read for all four
+    if isinstance(st.gl, fr.GLBlocks):
+        past = fr.gl_block_past(st.gl)  # (7, 4)
+    else:
+        past = fr.gl_past(st.gl.history, st.gl.count, st.orders, st.table, st.dtable)  # (7, 4): one read for all four
     hist_main, hist_surf = past[:, :3], past[:, 3:]
     if options.fractional == "caputo":
         # Caputo form: GL applied to e - p, p(t) = e(0) + de/dt(0) t (first-order Taylor part; for
@@ -219,7 +233,7 @@ def _history_parts(st: FractionalState, h, options: ControlOptions):
         # over lags 0..m is (e0 + e1 t_k) sum_r hw_r - e1 h sum_r r hw_r, from cumulative tables;
         # derivative orders only (an integral has no Caputo form).
         k = st.gl.count
-        L = st.gl.history.shape[-1]
+        L = st.cum.shape[2]
         m = jnp.minimum(k, L - 1)
         tk = k.astype(hist_main.dtype) * h
         S0 = st.cum[:, :, m, 0]  # (7, 4)
@@ -231,6 +245,8 @@ def _history_parts(st: FractionalState, h, options: ControlOptions):
 
 
 def fractional_update(st: FractionalState, e, h) -> FractionalState:
+    if isinstance(st.gl, fr.GLBlocks):
+        return st._replace(gl=fr.gl_block_push(st.gl, e), integral=st.integral + h * e**2 * jnp.sign(e))
     gl = fr.GLStream(jax.vmap(lambda hist, x: fr.gl_stream_push(hist, st.gl.count, x))(st.gl.history, e), st.gl.count + 1)
     return st._replace(gl=gl, integral=st.integral + h * e**2 * jnp.sign(e))
 
@@ -286,7 +302,10 @@ def _fractional_controller(name, use_fpid, use_nfsmc):
     def update(st, gains, e, h, options):
         return fractional_update(st, e, h)
 
-    return Controller(name, init, law, update)
+    def flush(st, gains, h, options):
+        return st._replace(gl=fr.gl_block_flush(st.gl)) if isinstance(st.gl, fr.GLBlocks) else st
+
+    return Controller(name, init, law, update, flush)
 
 
 FPID = _fractional_controller("FPID", True, False)

@@ -14,7 +14,11 @@ Three forms, one set of weights:
 * :func:`gl_stream_init` / :func:`gl_stream_step` -- streaming inside ``lax.scan``: one ring
   buffer of the last L samples, several orders read from it at once (the controllers need
   D^mu, D^-mu and D^{mu+1} of the same error);
-* :func:`gl_blocked` -- the same sums computed a block of b steps at a time: the part reaching
+* :class:`GLBlocks` (:func:`gl_block_init` / ``_past`` / ``_push`` / ``_flush``) -- streaming
+  a block of b steps at a time: the part of each sum reaching back before the block comes from
+  a partitioned FFT convolution once per block, the part inside it from a direct product;
+  O(L / b + b) work per step instead of O(L) (the loop's ``ControlOptions.gl_block``);
+* :func:`gl_blocked` -- offline, the same sums computed a block of b steps at a time: the part reaching
   back before the block is one (b x L) Toeplitz matrix product per block, the part inside the
   block a (b x b) one. Exact; it reads the history once per block instead of once per step.
 
@@ -182,6 +186,94 @@ def gl_stream_step(state: GLStream, x, table):
     """Push sample ``x`` (shape S); return the new state and D^mu_j x at this step, S + (n,)."""
     out, hist = gl_stream_peek(state, x, table)
     return GLStream(hist, state.count + 1), out
+
+
+# ---- streaming in blocks: partitioned FFT convolution ---------------------------------------------
+
+
+class GLBlocks(NamedTuple):
+    """Streaming GL sums computed a block of b samples at a time (uniformly partitioned FFT
+    convolution, the "frequency-domain delay line" of real-time audio filters).
+
+    For the sample k = j b + i of block j, the sum over lags 1..L-1 splits at the block start:
+    lags 1..i reach samples of this block (``rbuf``; a direct product of <= b terms per step)
+    and lags i+1..L-1 reach the P blocks before it. That far part does not change while the
+    block is filled, so it is computed once per block for all b positions (``far``): block p
+    back (p = 1..P) contributes the linear convolution of its b samples with the weight segment
+    of lags (p-1) b + 1 .. (p+1) b - 1, which an FFT of size 2b gives without wrap-around at the
+    b outputs needed. The spectra of the last P blocks are kept (``fdl``), so one forward FFT per
+    component and one inverse FFT per component and order are done per block, plus P (b+1)
+    complex products per component and order: O(L + b log b) per block instead of O(b L).
+    Exact up to rounding (FFT error ~ eps log b).
+    """
+
+    rbuf: jax.Array  # S + (b,): this block's samples, newest-first: rbuf[..., b-1-i] holds position i
+    fdl: jax.Array  # S + (P, b+1) complex: rfft (size 2b) of the P blocks before this one, newest first
+    far: jax.Array  # S + (n, b): the far part of each order's sum at each position of this block
+    count: jax.Array  # () int32: samples pushed so far
+    spec: jax.Array  # S' + (n, P, b+1) complex, constant: rfft of each order's weight segments
+    near: jax.Array  # S' + (n, 2b-1), constant: near[..., m] = h^-mu w_{m-b+1} for m-b+1 >= 1, else 0
+
+
+def gl_block_partitions(L: int, b: int) -> int:
+    """P, the number of past blocks of b samples that lags 1..L-1 reach beyond the current one."""
+    return max(1, (int(L) - 2) // int(b) + 1)
+
+
+def gl_block_init(shape, orders, h, L: int, b: int, dtype=jnp.float64) -> GLBlocks:
+    """An empty history (zero before t = 0) of a signal of shape ``shape`` = S, with the weight
+    spectra of ``orders`` (shape S' + (n,), S' broadcasting against S) for memory L and block b."""
+    L, b = int(L), int(b)
+    if b < 1:
+        raise ValueError(f"gl_block_init: block = {b}; give a block of >= 1 samples")
+    P = gl_block_partitions(L, b)
+    orders = jnp.asarray(orders, dtype)
+    w = gl_weights(orders, L, dtype=dtype) * jnp.asarray(h, dtype) ** (-orders[..., None])  # S' + (n, L)
+    w = jnp.concatenate([w, jnp.zeros(w.shape[:-1] + ((P + 2) * b,), dtype)], -1)  # lags >= L weigh 0
+    seg = (jnp.arange(P)[:, None]) * b + 1 + jnp.arange(2 * b - 1)[None, :]  # (P, 2b-1): lags of block p = 1..P
+    spec = jnp.fft.rfft(w[..., seg], n=2 * b, axis=-1)  # S' + (n, P, b+1)
+    lag = jnp.arange(2 * b - 1) - (b - 1)
+    near = jnp.where(lag >= 1, w[..., jnp.clip(lag, 0, None)], 0.0)  # S' + (n, 2b-1)
+    n = orders.shape[-1]
+    S = tuple(shape)
+    return GLBlocks(
+        rbuf=jnp.zeros(S + (b,), dtype),
+        fdl=jnp.zeros(S + (P, b + 1), spec.dtype),
+        far=jnp.zeros(S + (n, b), dtype),
+        count=jnp.zeros((), jnp.int32),
+        spec=spec,
+        near=near,
+    )
+
+
+def gl_block_past(state: GLBlocks):
+    """The GL sums over lags 1..L-1 at the step the next sample would be pushed, S + (n,): as
+    :func:`gl_stream_past`, the newest sample's term left out."""
+    b = state.rbuf.shape[-1]
+    i = state.count % b
+    near = jax.lax.dynamic_slice_in_dim(state.near, i, b, axis=-1)  # S' + (n, b): lag i - position
+    far = jax.lax.dynamic_index_in_dim(state.far, i, axis=-1, keepdims=False)
+    return far + jnp.einsum("...nb,...b->...n", near, state.rbuf)
+
+
+def gl_block_push(state: GLBlocks, x) -> GLBlocks:
+    """Write sample ``x`` (shape S) into the block. The block must be flushed
+    (:func:`gl_block_flush`) after every b pushes, before the next sum is read."""
+    b = state.rbuf.shape[-1]
+    i = state.count % b
+    rbuf = jax.lax.dynamic_update_index_in_dim(state.rbuf, jnp.asarray(x, state.rbuf.dtype), b - 1 - i, axis=-1)
+    return state._replace(rbuf=rbuf, count=state.count + 1)
+
+
+def gl_block_flush(state: GLBlocks) -> GLBlocks:
+    """Close a full block: its spectrum enters the delay line and the far parts of the next
+    block are computed. Call when ``count`` is a multiple of b."""
+    b = state.rbuf.shape[-1]
+    X = jnp.fft.rfft(jnp.flip(state.rbuf, -1), n=2 * b, axis=-1)  # S + (b+1,)
+    fdl = jnp.concatenate([X[..., None, :], state.fdl[..., :-1, :]], axis=-2)
+    Y = jnp.einsum("...npf,...pf->...nf", state.spec, fdl)
+    far = jnp.fft.irfft(Y, n=2 * b, axis=-1)[..., b - 1 : 2 * b - 1].astype(state.far.dtype)
+    return state._replace(fdl=fdl, far=far)
 
 
 # ---- blocked exact scheme --------------------------------------------------------------------

@@ -165,12 +165,17 @@ def rollout(
         step = _continuous_step
     else:
         step = _sampled_step
-    # The controller state's constant leaves (those its update returns unchanged: weight tables,
-    # orders) are closed over by the scan body instead of carried: reverse mode then treats them
-    # as loop invariants (not saved per step) and vmap does not copy them per rollout.
+    # GL sums in blocks (ControlOptions.gl_block = b > 0): the controller's flush runs after every
+    # b samples pushed into its history; the scans below are nested so that it does.
+    b = int(options.gl_block) if controller.flush is not None else 0
+    # The controller state's constant leaves (those its update and flush return unchanged: weight
+    # tables, orders) are closed over by the scan body instead of carried: reverse mode then treats
+    # them as loop invariants (not saved per step) and vmap does not copy them per rollout.
     leaves, treedef = jax.tree.flatten(st)
-    probe = jax.tree.leaves(controller.update(st, gains, e0, h, options))
-    is_const = [a is b for a, b in zip(leaves, probe)]
+    probes = [jax.tree.leaves(controller.update(st, gains, e0, h, options))]
+    if b:
+        probes.append(jax.tree.leaves(controller.flush(st, gains, h, options)))
+    is_const = [all(a is pr[i] for pr in probes) for i, a in enumerate(leaves)]
     consts = [a for a, c in zip(leaves, is_const) if c]
     split = lambda s: [a for a, c in zip(jax.tree.leaves(s), is_const) if not c]
 
@@ -201,23 +206,59 @@ def rollout(
         out = keep(out, frozen)
         return (q1, v1, y1, split(st1), div, t_div, j_div), out
 
+    def flush(carry):
+        q, v, y, dyn, *flags = carry
+        return (q, v, y, split(controller.flush(merge(dyn), gains, h, options)), *flags)
+
+    def run(carry, ks):
+        """The steps ``ks`` (a multiple of b of them when b > 0), flushing after every b."""
+        if not b:
+            return jax.lax.scan(body, carry, ks)
+
+        def blk(c, kb):
+            c, o = jax.lax.scan(body, c, kb)
+            return flush(c), o
+
+        c, o = jax.lax.scan(blk, carry, ks.reshape(-1, b))
+        return c, tuple(x.reshape((-1,) + x.shape[2:]) for x in o)
+
+    carry = carry0
+    parts = []
+    done = 0
+    if b:
+        # Blocks are counted in samples pushed: the continuous mode pushed e_0 before the loop, so
+        # its first block has b - 1 steps.
+        pushed = 1 if cfg.mode == "continuous" else 0
+        head = min((b - pushed % b) % b, n)
+        if head:
+            carry, o = jax.lax.scan(body, carry, jnp.arange(head))
+            parts.append(o)
+            done = head
+            if (pushed + head) % b == 0:
+                carry = flush(carry)
+    unit = max(b, 1)
+    rest = n - done
     B = int(cfg.checkpoint_every)
-    if B > 0 and n > B:
+    if rest > 0 and B > 0 and rest > B:
         # Gradient checkpointing: an outer scan over blocks of B steps stores only the carry at each
         # block boundary; the inner scan over a block is recomputed in the backward pass.
-        nb = -(-n // B)
-        ks = jnp.arange(nb * B).reshape(nb, B)
+        B = -(-B // unit) * unit
+        nb = -(-rest // B)
+        ks = done + jnp.arange(nb * B).reshape(nb, B)
 
         @functools.partial(jax.checkpoint, prevent_cse=False)
-        def block(carry, kb):
-            return jax.lax.scan(body, carry, kb)
+        def block(c, kb):
+            return run(c, kb)
 
-        (_, _, _, _, div, t_div, j_div), outs = jax.lax.scan(block, carry0, ks)
-        outs = tuple(o.reshape((nb * B,) + o.shape[2:])[:n] for o in outs)
-        if nb * B != n:  # the padded steps ran past the end: recompute the flags without them
-            div, t_div, j_div = _flags_until(outs, n, cfg, t_div, j_div, div)
-    else:
-        (_, _, _, _, div, t_div, j_div), outs = jax.lax.scan(body, carry0, jnp.arange(n))
+        carry, o = jax.lax.scan(block, carry, ks)
+        parts.append(tuple(x.reshape((nb * B,) + x.shape[2:]) for x in o))
+    elif rest > 0:
+        carry, o = run(carry, done + jnp.arange(-(-rest // unit) * unit))
+        parts.append(o)
+    outs = tuple(jnp.concatenate(xs)[:n] if len(xs) > 1 else xs[0][:n] for xs in zip(*parts))
+    (_, _, _, _, div, t_div, j_div) = carry
+    if outs[0].shape[0] != sum(p[0].shape[0] for p in parts):  # padded steps ran past the end: flags without them
+        div, t_div, j_div = _flags_until(outs, n, cfg, t_div, j_div, div)
     t, qs, vs, rs, es, us, ss = outs
     return Trajectory(t, qs, vs, rs, es, us, ss, div, t_div, j_div)
 
