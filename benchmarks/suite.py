@@ -5,6 +5,7 @@
 One arm-step = one 1 kHz control period of the 7-DOF arm with one plant step (RK4, or semi-implicit
 Euler with --integrator euler: MuJoCo's default; every column then uses it).
   * ours: marse_jax.rollout, NCFPIDSMC, sampled-data loop, GL memory L = 1000 samples (1 s),
+    GL sums in blocks of --gl-block steps (default 64; 0: one ring-buffer sum per step),
     vmapped over the batch (noise seeds), on the default JAX device;
   * ours-mjx: the same rollout with backend="mjx" (the plant stepped by mjx.step);
   * mjx-pd: the same arm (to_mjcf) under MJX, a plain joint PD, mjx.step (RK4) in a lax.scan, vmapped;
@@ -66,7 +67,7 @@ KP = KD = None  # set in main() (after the XLA flags): _pd_gains()
 MJ_INTEGRATOR = "RK4"  # MuJoCo's name for --integrator (set in main)
 
 
-def ours(B, steps, dtype, reps, backend="native", integrator="rk4"):
+def ours(B, steps, dtype, reps, backend="native", integrator="rk4", gl_block=0):
     import jax
     import jax.numpy as jnp
 
@@ -77,7 +78,7 @@ def ours(B, steps, dtype, reps, backend="native", integrator="rk4"):
                      mj.add_human_arm(mj.etsmarse_params(), 75.0))
     g = mj.make_gains(dtype=dtype, kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
     cfg = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5, integrator=integrator)
-    opts = mj.ControlOptions(memory_s=1.0)
+    opts = mj.ControlOptions(memory_s=1.0, gl_block=gl_block)
     ref = RF.hand_to_mouth()
     ctrl = mj.get_controller("NCFPIDSMC")
 
@@ -95,10 +96,20 @@ def ours(B, steps, dtype, reps, backend="native", integrator="rk4"):
         # XLA's cost analysis counts a scan body once (checked: a 100- and a 1000-step scan report the
         # same FLOPs), so flops / B is one closed-loop step of one rollout (the RK4 stage scan inside
         # it is counted once too: the plant part is undercounted 4x, the GL part is exact).
-        # Bytes: the history every step must read, 7 joints x L samples (the weight tables are
-        # shared by the batch); XLA's "bytes accessed" counts every operand of every op, caches ignored.
+        # Bytes: the history every step must read (the weight tables are shared by the batch):
+        # 7 joints x L samples per step; with GL blocks of b, the block's samples (7 b) and far
+        # parts (7 x 4) per step, and per block the delay line's P spectra of b + 1 complex numbers
+        # read and written (7 x P x (b+1) x 2 x 2) and the far parts written (7 x 4 x b).
+        # XLA's "bytes accessed" counts every operand of every op, caches ignored. With blocks its
+        # FLOP count includes one flush per step (the outer scan body is counted once, like the
+        # inner): an upper bound on the FLOPs per step.
         L = int(round(opts.memory_s / cfg.h))
-        cost = {"flops": float(ca.get("flops", 0)) / B, "bytes": 7 * L * jnp.dtype(dtype).itemsize,
+        if gl_block:
+            b, P = gl_block, mj.fractional.gl_block_partitions(L, gl_block)
+            words = 7 * b + 28 + (7 * P * (b + 1) * 4 + 28 * b) / b
+        else:
+            words = 7 * L
+        cost = {"flops": float(ca.get("flops", 0)) / B, "bytes": words * jnp.dtype(dtype).itemsize,
                 "xla_bytes_accessed": float(ca.get("bytes accessed", 0)) / B}
     except Exception:  # noqa: BLE001
         pass
@@ -200,6 +211,7 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx mjx mujoco numpy")
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"], help="plant step of ours (and of MuJoCo, MJX)")
+    ap.add_argument("--gl-block", type=int, default=64, help="ControlOptions.gl_block of ours (0: one ring-buffer GL sum per step)")
     ap.add_argument("--peak-flops", type=float)
     ap.add_argument("--peak-bw", type=float)
     ap.add_argument("--json")
@@ -216,21 +228,22 @@ def main(argv=None):
     # Datasheet peaks (SXM): FP32 67 TFLOP/s on both; HBM 3.35 TB/s on an H100, 4.8 TB/s on an H200.
     peak_flops = args.peak_flops or (67e12 if gpu else None)
     peak_bw = args.peak_bw or ((3.35e12 if "H100" in dev.device_kind else 4.8e12) if gpu else None)
-    print(f"device {dev.device_kind} ({dev.platform}), {args.dtype}, {args.steps} arm-steps per rollout, {os.cpu_count()} CPU threads")
+    print(f"device {dev.device_kind} ({dev.platform}), {args.dtype}, {args.steps} arm-steps per rollout, {os.cpu_count()} CPU threads, "
+          f"{args.integrator}, gl_block {args.gl_block}")
     print(f"{'batch':>7} | {'ours':>10} {'(compile)':>9} | {'ours-mjx':>10} {'(compile)':>9} | {'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} | roofline")
     rows = []
     np_rate = None if "numpy" in args.skip else numpy_loop(min(args.steps, 2000))
     for B in args.batches:
         row = {"batch": B}
         if "ours" not in args.skip:
-            c, r, cost = ours(B, args.steps, dtype, args.reps, integrator=args.integrator)
+            c, r, cost = ours(B, args.steps, dtype, args.reps, integrator=args.integrator, gl_block=args.gl_block)
             row.update(ours_steps_per_s=r, ours_compile_s=c, ours_cost_per_step=cost)
             if cost and peak_flops and peak_bw:
                 bound = min(peak_flops / max(cost["flops"], 1e-30), peak_bw / max(cost["bytes"], 1e-30))
                 row["roofline_steps_per_s"] = bound
                 row["roofline_fraction"] = r / bound
         if "ours-mjx" not in args.skip:
-            c, r, _ = ours(B, args.steps, dtype, args.reps, backend="mjx", integrator=args.integrator)
+            c, r, _ = ours(B, args.steps, dtype, args.reps, backend="mjx", integrator=args.integrator, gl_block=args.gl_block)
             row.update(ours_mjx_steps_per_s=r, ours_mjx_compile_s=c)
         if "mjx" not in args.skip:
             c, r = mjx_pd(B, args.steps, dtype, args.reps)
@@ -251,6 +264,7 @@ def main(argv=None):
     if np_rate:
         print(f"numpy loop over mj_step (one arm, Python): {np_rate:.3g} arm-steps/s")
     out = {"device": f"{dev.device_kind} ({dev.platform})", "dtype": args.dtype, "steps": args.steps, "cpu_threads": os.cpu_count(),
+           "integrator": args.integrator, "gl_block": args.gl_block,
            "numpy_loop_steps_per_s": np_rate, "peak_flops": peak_flops, "peak_bw": peak_bw, "rows": rows}
     if args.json:
         atomic_write(args.json, json.dumps(out, indent=1))

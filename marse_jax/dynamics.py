@@ -243,11 +243,17 @@ def inverse_dynamics(params: ArmParams, q, qd, qdd):
 
 
 def _id_primal(params, q, qd, qdd):
-    # M qdd + b rather than one Newton-Euler pass with qdd: when qdd depends on q (as in every
-    # control law), XLA:CPU compiled that pass 5x slower than the bias pass (15.4 vs 3.1 us per
-    # step, float32, one core); M and b from dynamics_terms did not have the problem.
-    M, b = dynamics_terms(params, q, qd)
-    return M @ qdd + b
+    # One Newton-Euler pass -- except on a CPU whose XLA still uses its fusion emitters (the
+    # commands turn them off: sharding.cpu_codegen_flags): with qdd depending on q, as in every
+    # control law, those compiled the pass 5x slower than the bias pass (15.4 vs 3.1 us per step,
+    # float32, one core), and M qdd + b from dynamics_terms is the faster there. With the emitters
+    # off the single pass is the faster: the 10 s CTPD rollout 96 -> 67 ms on one core.
+    from .sharding import cpu_fusion_emitters_on
+
+    if cpu_fusion_emitters_on():
+        M, b = dynamics_terms(params, q, qd)
+        return M @ qdd + b
+    return _inverse_dynamics(params, q, qd, qdd)
 
 
 def _id_fwd(params, q, qd, qdd):

@@ -92,14 +92,21 @@ def _check_continuous_plant(plant_params: ArmParams):
         )
 
 
-def _disturbance(key, k, cfg: LoopConfig, dtype, scale=1.0):
+def _noise_table(key, n: int, cfg: LoopConfig, dtype):
+    """The unit normal draws of E(t) for steps 0..n-1, drawn at once (one vectorised draw instead
+    of one per step inside the scan: 1 us of a 12 us control step on one CPU core); step k's draw
+    is that of ``fold_in(key, k)``, as a per-step draw would be. None without a disturbance."""
     if cfg.disturbance_sigma == 0 or key is None:
+        return None
+    shape = () if cfg.disturbance_shared else (N_JOINTS,)
+    return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(key, k), shape, dtype))(jnp.arange(n))
+
+
+def _disturbance(noise, k, cfg: LoopConfig, dtype, scale=1.0):
+    """E(t_k) of eq 38: sigma * randn, one draw for all joints (shared) or one per joint."""
+    if noise is None:
         return jnp.zeros(N_JOINTS, dtype)
-    kk = jax.random.fold_in(key, k)
-    sigma = cfg.disturbance_sigma * scale
-    if cfg.disturbance_shared:
-        return jnp.full(N_JOINTS, sigma * jax.random.normal(kk, (), dtype))
-    return sigma * jax.random.normal(kk, (N_JOINTS,), dtype)
+    return jnp.broadcast_to(cfg.disturbance_sigma * scale * noise[k], (N_JOINTS,)).astype(dtype)
 
 
 def _bad(q, qd, cfg: LoopConfig):
@@ -171,31 +178,44 @@ def rollout(
     # The controller state's constant leaves (those its update and flush return unchanged: weight
     # tables, orders) are closed over by the scan body instead of carried: reverse mode then treats
     # them as loop invariants (not saved per step) and vmap does not copy them per rollout.
+    # With blocks, the leaves that only the flush changes (the far parts, the delay line) are
+    # constant within a block: the outer scan carries them and the inner scan closes over them.
     leaves, treedef = jax.tree.flatten(st)
-    probes = [jax.tree.leaves(controller.update(st, gains, e0, h, options))]
-    if b:
-        probes.append(jax.tree.leaves(controller.flush(st, gains, h, options)))
-    is_const = [all(a is pr[i] for pr in probes) for i, a in enumerate(leaves)]
-    consts = [a for a, c in zip(leaves, is_const) if c]
-    split = lambda s: [a for a, c in zip(jax.tree.leaves(s), is_const) if not c]
+    same = lambda s: [x is y for x, y in zip(leaves, jax.tree.leaves(s))]
+    by_update = same(controller.update(st, gains, e0, h, options))
+    by_flush = same(controller.flush(st, gains, h, options)) if b else [True] * len(leaves)
+    kind = ["const" if u and f else "block" if u else "dyn" for u, f in zip(by_update, by_flush)]
+    pick = lambda s, k: [a for a, c in zip(jax.tree.leaves(s), kind) if c == k]
+    consts = pick(st, "const")
+    split = lambda s: pick(s, "dyn")
 
-    def merge(dyn):
-        it_c, it_d = iter(consts), iter(dyn)
-        return jax.tree.unflatten(treedef, [next(it_c) if c else next(it_d) for c in is_const])
+    def merge(dyn, blockvals=()):
+        its = {"const": iter(consts), "dyn": iter(dyn), "block": iter(blockvals)}
+        return jax.tree.unflatten(treedef, [next(its[c]) for c in kind])
 
     carry0 = (q, v, q, split(st), jnp.array(False), jnp.array(jnp.inf, dt), jnp.array(-1))
+    # The steps run: with blocks, a first (shorter) block in the continuous mode -- it pushed e_0
+    # before the loop and blocks are counted in samples pushed; then whole blocks (of b steps, or
+    # of checkpoint_every rounded up to b), the last one padded past the end.
+    unit = max(b, 1)
+    head = min((b - (1 if cfg.mode == "continuous" else 0) % b) % b, n) if b else 0
+    rest = n - head
+    B = int(cfg.checkpoint_every)
+    B = -(-B // unit) * unit if B > 0 and rest > B else 0
+    n_run = head + (-(-rest // B) * B if B else -(-rest // unit) * unit)
+    noise = _noise_table(key, n_run, cfg, dt)
 
-    def body(carry, k):
+    def body(carry, k, blockvals=()):
         q, v, y, dyn, div, t_div, j_div = carry
-        st = merge(dyn)
-        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale)
+        st = merge(dyn, blockvals)
+        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale)
         bad, joint = _bad(q1, v1, cfg)
         new_div = bad & ~div
         t_now = out[0]
         t_div = jnp.where(new_div, t_now, t_div)
         j_div = jnp.where(new_div, joint, j_div)
         div = div | bad
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(div, b, a), new, old)
+        keep = lambda new, old: jax.tree.map(lambda x, x_old: jnp.where(div, x_old, x), new, old)
         # Only the plant state is frozen. The controller state is not: it stays finite (it is
         # updated from the last finite state), and a select over it would touch every leaf every
         # step and, under vmap, give the batch axis to whatever it selects.
@@ -206,58 +226,49 @@ def rollout(
         out = keep(out, frozen)
         return (q1, v1, y1, split(st1), div, t_div, j_div), out
 
-    def flush(carry):
+    def flush(carry, blockvals):
         q, v, y, dyn, *flags = carry
-        return (q, v, y, split(controller.flush(merge(dyn), gains, h, options)), *flags)
+        st = controller.flush(merge(dyn, blockvals), gains, h, options)
+        return (q, v, y, split(st), *flags), pick(st, "block")
 
     def run(carry, ks):
-        """The steps ``ks`` (a multiple of b of them when b > 0), flushing after every b."""
+        """The steps ``ks`` (a multiple of b of them when b > 0), flushing after every b; with
+        blocks the carry is (loop carry, block-constant leaves)."""
         if not b:
             return jax.lax.scan(body, carry, ks)
 
         def blk(c, kb):
-            c, o = jax.lax.scan(body, c, kb)
-            return flush(c), o
+            inner, blockvals = c
+            inner, o = jax.lax.scan(lambda c_, k: body(c_, k, blockvals), inner, kb)
+            return flush(inner, blockvals), o
 
         c, o = jax.lax.scan(blk, carry, ks.reshape(-1, b))
         return c, tuple(x.reshape((-1,) + x.shape[2:]) for x in o)
 
-    carry = carry0
+    carry = (carry0, pick(st, "block")) if b else carry0
     parts = []
-    done = 0
-    if b:
-        # Blocks are counted in samples pushed: the continuous mode pushed e_0 before the loop, so
-        # its first block has b - 1 steps.
-        pushed = 1 if cfg.mode == "continuous" else 0
-        head = min((b - pushed % b) % b, n)
-        if head:
-            carry, o = jax.lax.scan(body, carry, jnp.arange(head))
-            parts.append(o)
-            done = head
-            if (pushed + head) % b == 0:
-                carry = flush(carry)
-    unit = max(b, 1)
-    rest = n - done
-    B = int(cfg.checkpoint_every)
-    if rest > 0 and B > 0 and rest > B:
+    if head:
+        inner, blockvals = carry
+        inner, o = jax.lax.scan(lambda c_, k: body(c_, k, blockvals), inner, jnp.arange(head))
+        parts.append(o)
+        carry = flush(inner, blockvals) if head == b - 1 else (inner, blockvals)
+    if B:
         # Gradient checkpointing: an outer scan over blocks of B steps stores only the carry at each
         # block boundary; the inner scan over a block is recomputed in the backward pass.
-        B = -(-B // unit) * unit
-        nb = -(-rest // B)
-        ks = done + jnp.arange(nb * B).reshape(nb, B)
+        nb = (n_run - head) // B
 
         @functools.partial(jax.checkpoint, prevent_cse=False)
         def block(c, kb):
             return run(c, kb)
 
-        carry, o = jax.lax.scan(block, carry, ks)
+        carry, o = jax.lax.scan(block, carry, head + jnp.arange(nb * B).reshape(nb, B))
         parts.append(tuple(x.reshape((nb * B,) + x.shape[2:]) for x in o))
-    elif rest > 0:
-        carry, o = run(carry, done + jnp.arange(-(-rest // unit) * unit))
+    elif n_run > head:
+        carry, o = run(carry, head + jnp.arange(n_run - head))
         parts.append(o)
     outs = tuple(jnp.concatenate(xs)[:n] if len(xs) > 1 else xs[0][:n] for xs in zip(*parts))
-    (_, _, _, _, div, t_div, j_div) = carry
-    if outs[0].shape[0] != sum(p[0].shape[0] for p in parts):  # padded steps ran past the end: flags without them
+    (_, _, _, _, div, t_div, j_div) = carry[0] if b else carry
+    if n_run != n:  # padded steps ran past the end: the flags without them
         div, t_div, j_div = _flags_until(outs, n, cfg, t_div, j_div, div)
     t, qs, vs, rs, es, us, ss = outs
     return Trajectory(t, qs, vs, rs, es, us, ss, div, t_div, j_div)
@@ -269,7 +280,7 @@ def _flags_until(outs, n, cfg, t_div, j_div, div):
     return div & keep, jnp.where(keep, t_div, jnp.inf), jnp.where(keep, j_div, -1)
 
 
-def _continuous_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0):
+def _continuous_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0):
     h = cfg.h
     dt = q.dtype
     t1 = (k + 1).astype(dt) * h
@@ -286,7 +297,7 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, key, c
 
         Mp, bp = mjx_plant.terms(mjx_model, q, v)
     Fp = plant.joint_friction(plant_params, v, cfg.friction_smooth)
-    E = _disturbance(key, k, cfg, dt, dscale)
+    E = _disturbance(noise, k, cfg, dt, dscale)
     A = Mp / h + h * law.K_e + law.K_ed
     rhs = Mp @ v / h + law.u_bar + law.K_e @ (r1 - q) + law.K_ed @ rd1 - bp - Fp - E
     v1 = jnp.linalg.solve(A, rhs)
@@ -297,7 +308,7 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, key, c
     return (q1, v1, q1, st1), (t1, q1, v1, r1, e1, u, s)
 
 
-def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0):
+def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0):
     T = cfg.h
     dt = q.dtype
     tk = k.astype(dt) * T
@@ -308,7 +319,7 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, key, cfg,
     # The model part M a + b in one Newton-Euler pass of the nominal model at the measured state.
     u = plant.saturate(law.at(ctx.e, ctx.ed, lambda a: dynamics.inverse_dynamics(nominal, y, v, a)), plant_params.torque_limit)
     st1 = controller.update(st, gains, ctx.e, T, options)
-    E = _disturbance(key, k, cfg, dt, dscale)
+    E = _disturbance(noise, k, cfg, dt, dscale)
     hp = T / cfg.substeps
 
     def sub(c, _):

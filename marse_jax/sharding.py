@@ -52,6 +52,15 @@ def cpu_codegen_flags() -> bool:
     return True
 
 
+def cpu_fusion_emitters_on() -> bool:
+    """Whether computations here are compiled by XLA:CPU with its fusion emitters (the default
+    backend is the CPU and XLA_FLAGS does not turn them off). Read at trace time by code whose
+    fastest form depends on it (dynamics._id_primal)."""
+    if jax.default_backend() != "cpu":
+        return False
+    return "--xla_cpu_use_fusion_emitters=false" not in os.environ.get("XLA_FLAGS", "")
+
+
 def batch_mesh(devices=None) -> Mesh:
     import numpy as np
 

@@ -210,3 +210,45 @@ def test_bad_gains_are_refused(field, value, words):
         C.validate_gains(g)
     with pytest.raises(ValueError, match="shape"):
         C.make_gains(kp=np.ones(6), ki=1, kd=1, mu=1.5, alpha=1, lam=1, ks=1)
+
+
+@pytest.mark.parametrize("mode", ["sampled", "continuous"])
+def test_gl_blocks_rollout_equals_per_step_sums(mode):
+    """The closed loop with its GL sums in blocks (ControlOptions.gl_block: FFT far part per block)
+    against the per-step ring-buffer sums (checked against hand computation above): equal to
+    rounding, with a duration that is no multiple of the block (padded steps), the continuous mode's
+    shorter first block, checkpoint blocks rounded up to the GL block, the Caputo correction, and
+    equal gradients in the gains."""
+    p = mj.ideal(mj.etsmarse_params())
+    ref = RF.hand_to_mouth()
+    g = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=jnp.linspace(0.3, 0.8, 7), alpha=5.0, lam=1.0, ks=0.05,
+                     mu_s=jnp.linspace(0.6, 0.2, 7))
+    key = jax.random.PRNGKey(3)
+
+    def run(b, ck, frac, grad):
+        cfg = R.LoopConfig(mode=mode, h=1e-3, substeps=2, disturbance_sigma=0.5, checkpoint_every=ck)
+        opts = C.ControlOptions(memory_s=0.1, gl_block=b, fractional=frac, share_mu=False, sign="tanh")
+        f = lambda g: R.rollout(p, p, C.NCFPIDSMC, g, ref, 0.301, key, cfg=cfg, options=opts)
+        tr = jax.jit(f)(g)
+        # (gradients in the sampled mode only: the continuous mode's reverse pass compiles for minutes)
+        return tr, (jax.jit(jax.grad(lambda g: jnp.mean(f(g).e ** 2)))(g) if grad else None)
+
+    for frac in ("gl", "caputo"):
+        grad = frac == "gl" and mode == "sampled"
+        base, gbase = run(0, 0, frac, grad)
+        assert not bool(base.diverged) and base.q.shape == (301, 7)
+        for b, ck in ((16, 0), (16, 50), (512, 0)):
+            tr, gr = run(b, ck, frac, grad and ck > 0)
+            assert tr.q.shape == base.q.shape
+            np.testing.assert_allclose(tr.q, base.q, rtol=0, atol=1e-11, err_msg=f"{frac} b={b} ck={ck}")
+            np.testing.assert_allclose(tr.u, base.u, rtol=0, atol=1e-9 * float(jnp.abs(base.u).max()))
+            if gr is not None:
+                for f in ("kp", "kd", "mu", "alpha", "mu_s"):
+                    a, e = getattr(gr, f), getattr(gbase, f)
+                    np.testing.assert_allclose(a, e, rtol=1e-7, atol=1e-9 * float(jnp.abs(e).max()), err_msg=f"d/d{f} {frac} b={b}")
+
+
+def test_gl_block_option_refused_when_bad():
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="gl_block"):
+            C.ControlOptions(gl_block=bad).validate()

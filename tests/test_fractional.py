@@ -97,6 +97,37 @@ def test_past_sum_plus_newest_equals_offline():
             np.testing.assert_allclose(out[:, j, n], ref, rtol=1e-10, atol=1e-12 * float(jnp.abs(ref).max()))
 
 
+@pytest.mark.parametrize("b", [1, 7, 16, 64, 150])
+def test_gl_blocks_equal_offline(b):
+    # GLBlocks (FFT far part once per block + direct near part), flushed every b pushes, against
+    # the explicit Toeplitz product of eq 35 at every step: block sizes that divide the signal or
+    # not, b = 1 (all far), b > L (all near at first, far reaching past the memory).
+    rng = np.random.default_rng(5)
+    n, h, L = 333, 1e-3, 100
+    x = jnp.asarray(rng.normal(size=(n, 7)))
+    mus = jnp.asarray(rng.uniform(-1.9, 2.9, size=(7, 3)))
+    st = fr.gl_block_init((7,), mus, h, L, b)
+    push = jax.jit(fr.gl_block_push)
+    flush = jax.jit(fr.gl_block_flush)
+    past = jax.jit(fr.gl_block_past)
+    out = []
+    for k in range(n):
+        out.append(past(st) + h ** (-mus) * x[k][:, None])
+        st = push(st, x[k])
+        if (k + 1) % b == 0:
+            st = flush(st)
+    out = jnp.stack(out)  # (n, 7, 3)
+    for j in range(7):
+        for m in range(3):
+            ref = fr.gl_derivative(x[:, j], mus[j, m], h, memory=L, method="toeplitz")
+            np.testing.assert_allclose(out[:, j, m], ref, rtol=1e-10, atol=1e-11 * float(jnp.abs(ref).max()))
+
+
+def test_gl_blocks_refuse_empty_block():
+    with pytest.raises(ValueError, match="block"):
+        fr.gl_block_init((7,), jnp.zeros((7, 1)), 1e-3, 100, 0)
+
+
 def test_gl_past_reverse_rule_equals_autodiff():
     # gl_past's custom VJP (order derivative through dtable, history cotangent through the table)
     # against plain autodiff of gl_stream_past with the table built from the orders, over a scan
