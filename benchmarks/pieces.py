@@ -99,16 +99,17 @@ def _child(steps, dtype_name):
     th = jnp.ones(7, dtype)
     rows["GL past sums + push (7 x 4 x L=1000)"] = {"forward_us": best(f, th), "value_and_grad_us": best(vg, th)}
     ref = RF.hand_to_mouth()
-    for ctrl_name in ("PID", "CTPD", "NCFPIDSMC"):
+    # (GL blocks: the rollout pads the steps to a multiple of the block, 1024 for 1000: counted per 1000)
+    for ctrl_name, gl_block in (("PID", 0), ("CTPD", 0), ("NCFPIDSMC", 0), ("NCFPIDSMC", 64)):
         ctrl = mj.get_controller(ctrl_name)
         cfg = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5, integrator="euler")
 
-        def loop_loss(th, ctrl=ctrl, cfg=cfg):
-            tr = mj.rollout(p, p, ctrl, g._replace(kp=g.kp * th), ref, steps * 1e-3, jax.random.PRNGKey(0), cfg=cfg, options=opts)
+        def loop_loss(th, ctrl=ctrl, cfg=cfg, o=opts._replace(gl_block=gl_block)):
+            tr = mj.rollout(p, p, ctrl, g._replace(kp=g.kp * th), ref, steps * 1e-3, jax.random.PRNGKey(0), cfg=cfg, options=o)
             return jnp.sum(tr.e**2)
 
         th = jnp.ones(7, dtype)
-        rows[f"closed loop {ctrl_name}, Euler"] = {"forward_us": best(jax.jit(loop_loss), th),
+        rows[f"closed loop {ctrl_name}, Euler" + (f", GL blocks of {gl_block}" if gl_block else "")] = {"forward_us": best(jax.jit(loop_loss), th),
                                                   "value_and_grad_us": best(jax.jit(jax.value_and_grad(loop_loss)), th)}
     print(json.dumps(rows))
 

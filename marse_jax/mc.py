@@ -281,6 +281,7 @@ def _parse(argv):
     ap.add_argument("--control-rate", type=float, default=1000.0)
     ap.add_argument("--substeps", type=int, default=2)
     ap.add_argument("--memory", type=float, default=0.25, help="GL memory, s")
+    ap.add_argument("--gl-block", type=int, default=64, help="GL sums in blocks of this many steps (FFT far part; 0: one ring-buffer sum per step); equal to rounding (default 64)")
     ap.add_argument("--body-mass", type=float, nargs=2, default=[50.0, 110.0])
     ap.add_argument("--friction-scale", type=float, nargs=2, default=[0.5, 1.5])
     ap.add_argument("--sigma", type=float, nargs=2, default=[0.0, 2.0], help="disturbance level range, N m")
@@ -353,7 +354,7 @@ def main(argv=None):
                   reference=RF.hand_to_mouth() if args.reference == "hand_to_mouth" else RF.sine(),
                   duration=args.duration,
                   cfg=LoopConfig(mode=args.mode, h=1.0 / args.control_rate, substeps=args.substeps, disturbance_sigma=1.0),
-                  options=ControlOptions(memory_s=args.memory), robot=robot, nominal_mass=args.nominal_mass, backend=args.backend)
+                  options=ControlOptions(memory_s=args.memory, gl_block=args.gl_block), robot=robot, nominal_mass=args.nominal_mass, backend=args.backend)
     ranges = {"body_mass": args.body_mass, "friction_scale": args.friction_scale, "sigma": args.sigma, "model_error": args.model_error}
     if not args.quiet:
         print(f"marse-mc: {setup.controller.name} ({args.gains}), {args.seeds} draws x {args.duration:g} s, {args.mode} mode, "
@@ -366,7 +367,7 @@ def main(argv=None):
     summary["timing"] = timing
     summary["setup"] = {"gains_file": args.gains, "controller": setup.controller.name, "duration_s": args.duration, "mode": args.mode,
                         "backend": args.backend, "dtype": args.dtype, "control_rate_hz": args.control_rate, "substeps": args.substeps,
-                        "reference": args.reference, "ranges": ranges, "nominal_mass": args.nominal_mass, "seed": args.seed,
+                        "reference": args.reference, "gl_block": args.gl_block, "ranges": ranges, "nominal_mass": args.nominal_mass, "seed": args.seed,
                         "device": f"{jax.device_count()} x {jax.devices()[0].device_kind}", "jax": jax.__version__}
     for k in METRICS:  # a non-finite statistic would be a bug of ours: refuse to write it
         if summary[k] is not None and not np.all(np.isfinite(np.asarray(summary[k]["max"]))):
