@@ -83,7 +83,11 @@ def ours(B, steps, dtype, reps, backend="native", integrator="rk4", gl_block=0):
     ctrl = mj.get_controller("NCFPIDSMC")
 
     def run(keys):
-        tr = jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, steps * 1e-3, k, cfg=cfg, options=opts, backend=backend))(keys)
+        one = lambda k: mj.rollout(p, p, ctrl, g, ref, steps * 1e-3, k, cfg=cfg, options=opts, backend=backend)
+        if B == 1:  # one rollout is run as one, not as a batch of one (vmap's batch axis of 1 costs ~15 % on a CPU)
+            tr = one(keys[0])
+            return tr.q[None, -1], tr.diverged[None]
+        tr = jax.vmap(one)(keys)
         return tr.q[:, -1], tr.diverged
 
     keys = jax.random.split(jax.random.PRNGKey(0), B)

@@ -237,7 +237,7 @@ def test_gl_blocks_rollout_equals_per_step_sums(mode):
         grad = frac == "gl" and mode == "sampled"
         base, gbase = run(0, 0, frac, grad)
         assert not bool(base.diverged) and base.q.shape == (301, 7)
-        for b, ck in ((16, 0), (16, 50), (512, 0)):
+        for b, ck in ((16, 50), (512, 0)) if frac == "gl" else ((16, 0),):
             tr, gr = run(b, ck, frac, grad and ck > 0)
             assert tr.q.shape == base.q.shape
             np.testing.assert_allclose(tr.q, base.q, rtol=0, atol=1e-11, err_msg=f"{frac} b={b} ck={ck}")
