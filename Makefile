@@ -33,6 +33,7 @@ bench: $(VENV)/.installed
 	$(PY) benchmarks/suite.py --batches 1 --json results/bench/suite_cpu_b1.json
 	$(PY) benchmarks/suite.py --batches 16 256 1024 --skip mjx ours-mjx numpy --json results/bench/suite_cpu_batch.json
 	taskset -c 0 $(PY) benchmarks/suite.py --batches 1 --steps 10000 --reps 2 --skip mjx ours-mjx numpy --integrator euler --json results/bench/suite_cpu1core_10s_euler.json
+	taskset -c 0 $(PY) benchmarks/suite.py --batches 1 --steps 10000 --reps 2 --skip mjx ours-mjx numpy mujoco --integrator euler --gl-block 0 --json results/bench/suite_cpu1core_10s_euler_b0.json
 	taskset -c 0 $(PY) benchmarks/suite.py --batches 1 --steps 10000 --reps 2 --skip mjx ours-mjx numpy --json results/bench/suite_cpu1core_10s_rk4.json
 	taskset -c 0 $(PY) benchmarks/pieces.py --json results/bench/pieces_cpu1core.json
 	taskset -c 0 $(PY) benchmarks/grad.py --seeds 1 --horizons 1 5 10 --checkpoint 0 100 --reps 1 --json results/bench/grad_cpu1core.json
