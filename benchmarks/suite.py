@@ -1,6 +1,6 @@
 """Closed-loop arm-steps/s against batch size, side by side in one process (issue 6).
 
-    python benchmarks/suite.py [--batches 1 16 256 ...] [--steps 200] [--dtype float32] [--json FILE]
+    python benchmarks/suite.py [--batches 1 16 256 ...] [--steps 256] [--dtype float32] [--json FILE]
 
 One arm-step = one 1 kHz control period of the 7-DOF arm with one plant step (RK4, or semi-implicit
 Euler with --integrator euler: MuJoCo's default; every column then uses it).
@@ -210,7 +210,7 @@ def main(argv=None):
     KP, KD = _pd_gains()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 1024])
-    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=256, help="arm-steps per rollout (a multiple of --gl-block: the loop pads to whole blocks)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx mjx mujoco numpy")
