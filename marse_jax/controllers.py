@@ -246,8 +246,9 @@ def _history_parts(st: FractionalState, h, options: ControlOptions):
 
 def fractional_update(st: FractionalState, e, h) -> FractionalState:
     if isinstance(st.gl, fr.GLBlocks):
-        return st._replace(gl=fr.gl_block_push(st.gl, e), integral=st.integral + h * e**2 * jnp.sign(e))
-    gl = fr.GLStream(jax.vmap(lambda hist, x: fr.gl_stream_push(hist, st.gl.count, x))(st.gl.history, e), st.gl.count + 1)
+        gl = fr.gl_block_push(st.gl, e)
+    else:
+        gl = fr.GLStream(jax.vmap(lambda hist, x: fr.gl_stream_push(hist, st.gl.count, x))(st.gl.history, e), st.gl.count + 1)
     return st._replace(gl=gl, integral=st.integral + h * e**2 * jnp.sign(e))
 
 

@@ -316,6 +316,8 @@ def _check(args):
         bad("model-error", f"{args.model_error}", "give a relative error in [0, 1)")
     if args.chunk < 1:
         bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
+    if args.gl_block < 0:
+        bad("gl-block", f"{args.gl_block}", "give 0 (per-step GL sums) or a block of >= 1 steps")
 
 
 def main(argv=None):

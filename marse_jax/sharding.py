@@ -58,7 +58,7 @@ def cpu_fusion_emitters_on() -> bool:
     fastest form depends on it (dynamics._id_primal)."""
     if jax.default_backend() != "cpu":
         return False
-    return "--xla_cpu_use_fusion_emitters=false" not in os.environ.get("XLA_FLAGS", "")
+    return CPU_CODEGEN_FLAGS[0] not in os.environ.get("XLA_FLAGS", "")
 
 
 def batch_mesh(devices=None) -> Mesh:

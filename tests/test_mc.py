@@ -45,6 +45,7 @@ def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     (["--seeds", "0"], "--seeds"),
     (["--body-mass", "80", "50"], "--body-mass"),
     (["--model-error", "1.5"], "--model-error"),
+    (["--gl-block", "-1"], "--gl-block"),
     (["--gains", "/nonexistent.toml"], "does not exist"),
 ])
 def test_bad_arguments_are_refused_and_nothing_written(tmp_path, capsys, args, key):
