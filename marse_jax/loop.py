@@ -32,7 +32,7 @@ from .controllers import ControlOptions, Controller, Gains, LawContext
 from .params import N_JOINTS, ArmParams
 
 MODES = ("continuous", "sampled")
-BACKENDS = ("native", "mjx")
+BACKENDS = ("native", "mjx", "ffi")
 
 
 class Trajectory(NamedTuple):
@@ -146,11 +146,24 @@ def rollout(
     the model of ``to_mjcf(plant_params)`` at the substep and integrator of ``cfg``; friction,
     saturation, backlash and disturbance still come from ``plant_params``.
 
+    ``backend="ffi"`` (CPU, sampled mode): the plant substeps run in the compiled C++ step of
+    :mod:`marse_jax.ffi_plant` -- the same model as the native one (equal to rounding), ~4x faster
+    per RK4 step on one core; reverse mode through it is the native step's VJP.
+
     ``disturbance_scale`` (traced, default 1) multiplies ``cfg.disturbance_sigma``: a per-rollout
     disturbance level for Monte-Carlo draws."""
     cfg.validate()
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")
+    if backend == "ffi":
+        if cfg.mode != "sampled":
+            raise ValueError("backend='ffi' steps the plant of the sampled-data loop; the continuous mode's implicit "
+                             "step needs M and the bias forces: use backend='native' there")
+        from .ffi_plant import available
+
+        ok, why = available()
+        if not ok:
+            raise RuntimeError(why)
     if backend == "mjx" and mjx_model is None:
         from .mjx_plant import mjx_model as _build
 
@@ -208,7 +221,7 @@ def rollout(
     def body(carry, k, blockvals=()):
         q, v, y, dyn, div, t_div, j_div = carry
         st = merge(dyn, blockvals)
-        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale)
+        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale, backend)
         bad, joint = _bad(q1, v1, cfg)
         new_div = bad & ~div
         t_now = out[0]
@@ -280,7 +293,7 @@ def _flags_until(outs, n, cfg, t_div, j_div, div):
     return div & keep, jnp.where(keep, t_div, jnp.inf), jnp.where(keep, j_div, -1)
 
 
-def _continuous_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0):
+def _continuous_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0, backend="native"):
     h = cfg.h
     dt = q.dtype
     t1 = (k + 1).astype(dt) * h
@@ -308,7 +321,7 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, noise,
     return (q1, v1, q1, st1), (t1, q1, v1, r1, e1, u, s)
 
 
-def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0):
+def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0, backend="native"):
     T = cfg.h
     dt = q.dtype
     tk = k.astype(dt) * T
@@ -328,6 +341,10 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
 
             q_, v_ = c
             return mjx_plant.step(mjx_model, q_, v_, u - plant.joint_friction(plant_params, v_, cfg.friction_smooth) - E), None
+        if backend == "ffi":
+            from . import ffi_plant
+
+            return ffi_plant.step(plant_params, *c, u, hp, method=cfg.integrator, external=E, friction_smooth=cfg.friction_smooth), None
         return plant.step(plant_params, *c, u, hp, method=cfg.integrator, external=E, friction_smooth=cfg.friction_smooth), None
 
     (q1, v1), _ = jax.lax.scan(sub, (q, v), None, length=cfg.substeps)

@@ -1,0 +1,161 @@
+"""The plant step compiled: ``plant.step`` as a C++ XLA FFI handler for the CPU (``backend="ffi"``).
+
+:func:`step` takes the same arguments and returns the same (q', qd') as :func:`marse_jax.plant.step`
+(eq 2/3 with viscous + Coulomb friction, semi-implicit Euler or RK4, tau and E held over the step),
+but the arithmetic runs in ``csrc/plant_step.cc``: straight-line C++ with the bias forces by
+Newton-Euler, M(q) by the composite-rigid-body algorithm and a Cholesky solve. It is one
+``custom_call`` inside the jitted graph, so it composes with ``jit``, ``vmap`` (any operand may be
+batched, parameters included) and ``lax.scan``; reverse mode is the VJP of the XLA step
+(:func:`marse_jax.plant.step`), recomputed from the saved inputs.
+
+Why: XLA:CPU compiles our scalar dynamics into ~50 fusions per forward-dynamics evaluation and
+duplicates shared subexpressions into each, so the XLA RK4 step costs ~12 us on one core where
+MuJoCo C takes ~8 us (``benchmarks/plant.py``). Straight-line C++ of the same model takes ~3 us.
+
+The library is built on first use with the C++ compiler of the machine (``$CXX``, default ``g++``;
+``-O3 -march=native``, no fast-math) against the FFI headers that jaxlib ships, and cached in
+``$MARSE_JAX_CACHE`` (default ``~/.cache/marse_jax``) under a hash of the source, the flags, the
+compiler, jaxlib and the CPU; a build takes ~4 s. CPU only: on a GPU, use ``backend="native"``.
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import plant
+from .params import N_JOINTS, ArmParams
+
+SOURCE = Path(__file__).with_name("csrc") / "plant_step.cc"
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
+N_PACKED = N_JOINTS * 19 + 3  # kParams of plant_step.cc
+_TARGETS = {jnp.dtype(jnp.float64): "marse_plant_step_f64", jnp.dtype(jnp.float32): "marse_plant_step_f32"}
+
+
+def _cpu_id() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def library_path() -> Path:
+    """Build (once; cached on disk) and return the shared library of ``csrc/plant_step.cc``."""
+    cxx = os.environ.get("CXX", "g++")
+    exe = shutil.which(cxx)
+    if exe is None:
+        raise RuntimeError(f"backend='ffi' compiles csrc/plant_step.cc with a C++ compiler, and {cxx!r} is not on "
+                           f"PATH: install g++ (or set CXX), or use backend='native'")
+    import jaxlib
+
+    include = jax.ffi.include_dir()
+    version = subprocess.run([exe, "--version"], capture_output=True, text=True).stdout.splitlines()[:1]
+    key = hashlib.sha256("\0".join([SOURCE.read_text(), *FLAGS, *version, jaxlib.__version__, _cpu_id()]).encode()).hexdigest()[:16]
+    cache = Path(os.environ.get("MARSE_JAX_CACHE", Path.home() / ".cache" / "marse_jax"))
+    out = cache / f"plant_step-{key}.so"
+    if out.exists():
+        return out
+    cache.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
+    os.close(fd)
+    try:
+        r = subprocess.run([exe, *FLAGS, "-I", include, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"backend='ffi': building {SOURCE.name} failed ({exe}):\n{r.stderr[-2000:]}")
+        os.replace(tmp, out)  # atomic: a concurrent build of the same key writes the same file
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _register() -> None:
+    lib = ctypes.cdll.LoadLibrary(str(library_path()))
+    for sym, name in (("MarsePlantStepF64", _TARGETS[jnp.dtype(jnp.float64)]), ("MarsePlantStepF32", _TARGETS[jnp.dtype(jnp.float32)])):
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
+
+
+def available() -> tuple[bool, str]:
+    """(True, "") when :func:`step` can run here, else (False, why)."""
+    if jax.default_backend() != "cpu":
+        return False, f"backend='ffi' has a CPU kernel only, and JAX's default device is {jax.default_backend()}"
+    try:
+        _register()
+    except (RuntimeError, OSError) as e:
+        return False, str(e)
+    return True, ""
+
+
+def pack_params(params: ArmParams, dtype=None):
+    """One arm's parameter vector of plant_step.cc, shape (136,): per link alpha, a, d,
+    theta_offset, mass, com[3], inertia[9] (row-major), friction_viscous, friction_coulomb;
+    then gravity[3]."""
+    dtype = dtype or params.mass.dtype
+    col = lambda x: jnp.asarray(x, dtype).reshape(N_JOINTS, -1)
+    links = jnp.concatenate([col(params.alpha), col(params.a), col(params.d), col(params.theta_offset), col(params.mass),
+                             col(params.com), col(params.inertia), col(params.friction_viscous), col(params.friction_coulomb)], axis=1)
+    return jnp.concatenate([links.reshape(-1), jnp.asarray(params.gravity, dtype)])
+
+
+def _call(params, q, qd, tau, ext, h, method, smooth):
+    _register()
+    dt = q.dtype
+    ops = [pack_params(params, dt), q, qd, tau, ext]  # one arm each; vmap adds the batch dimensions
+    out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 2
+    return tuple(jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="expand_dims")(
+        *ops, h=np.float64(h), method=np.int64(plant.METHODS.index(method)), smooth=np.float64(smooth)))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
+def _step(params, q, qd, tau, ext, h, method, smooth):
+    return _call(params, q, qd, tau, ext, h, method, smooth)
+
+
+def _step_fwd(params, q, qd, tau, ext, h, method, smooth):
+    return _call(params, q, qd, tau, ext, h, method, smooth), (params, q, qd, tau, ext)
+
+
+def _step_bwd(h, method, smooth, res, g):
+    _, vjp = jax.vjp(lambda p, a, b, c, e: plant.step(p, a, b, c, h, method, e, smooth), *res)
+    return vjp(g)
+
+
+_step.defvjp(_step_fwd, _step_bwd)
+
+
+def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_smooth=0.0):
+    """:func:`marse_jax.plant.step`, compiled (see the module docstring): one arm, q, qd, tau of
+    shape (7,) and ``external`` scalar or (7,), all of one float dtype (``vmap`` for a batch, as
+    with plant.step); ``h``, ``method`` and ``friction_smooth`` are Python numbers."""
+    if method not in plant.METHODS:
+        raise ValueError(f"step: method={method!r} is not one of {plant.METHODS}")
+    for name, v in (("h", h), ("friction_smooth", friction_smooth)):
+        if not isinstance(v, (int, float, np.floating, np.integer)):
+            raise TypeError(f"ffi_plant.step: {name} must be a Python number (it is compiled into the call), got {type(v).__name__}")
+    q = jnp.asarray(q)
+    if q.dtype not in _TARGETS:
+        raise TypeError(f"ffi_plant.step: q has dtype {q.dtype}; the kernel takes float32 or float64")
+    dt = q.dtype
+    qd, tau, ext = (jnp.asarray(x, dt) for x in (qd, tau, external))
+    ext = jnp.broadcast_to(ext, (N_JOINTS,)) if ext.ndim == 0 else ext
+    for name, x in (("q", q), ("qd", qd), ("tau", tau), ("external", ext)):
+        if x.shape != (N_JOINTS,):
+            raise ValueError(f"ffi_plant.step: {name} has shape {x.shape}; expected ({N_JOINTS},) (vmap for a batch)")
+    ok, why = available()
+    if not ok:
+        raise RuntimeError(why)
+    return _step(params, q, qd, tau, ext, float(h), method, float(friction_smooth))

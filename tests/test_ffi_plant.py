@@ -1,0 +1,152 @@
+"""The compiled plant step (marse_jax.ffi_plant, C++ through XLA's FFI) against MuJoCo, the XLA
+step it replaces, and finite differences. Its mass matrix is a composite-rigid-body algorithm that
+the XLA code does not have, so MuJoCo's M and bias forces are the reference for it."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import marse_jax as mj
+from marse_jax import ffi_plant, plant
+from marse_jax.references import hand_to_mouth
+
+
+def _params():
+    p = mj.add_human_arm(mj.etsmarse_params(), 75.0)
+    return p._replace(friction_viscous=p.friction_viscous + 0.3, friction_coulomb=p.friction_coulomb + 0.2)
+
+
+def test_equation_of_motion_matches_mujoco_at_random_states():
+    """One Euler step gives qdd = (qd' - qd) / h; M(q) qdd + bias(q, qd) from MuJoCo must give back
+    the torque minus friction and disturbance, at 100 random states (positions over the whole
+    circle, speeds up to 3 rad/s)."""
+    p = _params()
+    m = mujoco.MjModel.from_xml_string(mj.to_mjcf(p))
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(3)
+    n, h = 100, 1e-3
+    qs, vs = rng.uniform(-np.pi, np.pi, (n, 7)), rng.uniform(-3, 3, (n, 7))
+    taus, ext = rng.normal(0, 5, (n, 7)), rng.normal(0, 0.5, (n, 7))
+    _, v1 = jax.jit(jax.vmap(lambda q, v, t, e: ffi_plant.step(p, q, v, t, h, "euler", e)))(qs, vs, taus, ext)
+    qdd = (np.asarray(v1) - vs) / h
+    worst = 0.0
+    for k in range(n):
+        d.qpos[:], d.qvel[:] = qs[k], vs[k]
+        mujoco.mj_forward(m, d)
+        M = np.zeros((7, 7))
+        mujoco.mj_fullM(m, d, M)
+        F = np.asarray(plant.joint_friction(p, vs[k]))
+        resid = M @ qdd[k] + d.qfrc_bias - (taus[k] - F - ext[k])
+        worst = max(worst, np.max(np.abs(resid)) / (1 + np.max(np.abs(taus[k]))))
+    # qdd is recovered from a difference of velocities rounded at ~1e-16 * |v|, divided by h = 1e-3
+    assert worst < 1e-9, f"M qdd + bias - tau: largest residual {worst:.2e}"
+
+
+def test_integrators_match_mujoco():
+    """500 steps of semi-implicit Euler and of RK4 against MuJoCo's own, frictionless arm."""
+    p = mj.ideal(mj.add_human_arm(mj.etsmarse_params(), 75.0))
+    tau = jnp.array([1.0, -2.0, 0.5, 1.0, 0.1, -0.2, 0.05])
+    q0, qd0 = np.array([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2]), np.zeros(7)
+    for ours, theirs in (("euler", "Euler"), ("rk4", "RK4")):
+        m = mujoco.MjModel.from_xml_string(mj.to_mjcf(p, integrator=theirs))
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:], d.qfrc_applied[:] = q0, qd0, tau
+        stepper = jax.jit(lambda q, qd: ffi_plant.step(p, q, qd, tau, 1e-3, method=ours))
+        q, qd = jnp.asarray(q0), jnp.asarray(qd0)
+        for _ in range(500):
+            mujoco.mj_step(m, d)
+            q, qd = stepper(q, qd)
+        np.testing.assert_allclose(q, d.qpos, atol=1e-9, err_msg=f"{ours} positions vs MuJoCo {theirs}")
+        np.testing.assert_allclose(qd, d.qvel, atol=1e-8, err_msg=f"{ours} velocities vs MuJoCo {theirs}")
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+@pytest.mark.parametrize("smooth", [0.0, 0.05])
+def test_equals_the_xla_step_batched(method, smooth):
+    """Batched over states and over plant parameters (different masses per arm, nested vmap with
+    one axis each), with Coulomb friction exact or smoothed and a disturbance."""
+    p = _params()
+    rng = np.random.default_rng(0)
+    q, v, t = (jnp.asarray(rng.normal(size=(6, 7))) for _ in range(3))
+    ps = jax.vmap(lambda s: p._replace(mass=p.mass * s))(jnp.linspace(0.8, 1.2, 4))
+    run = lambda f: jax.jit(jax.vmap(jax.vmap(lambda pp, a, b, c: f(pp, a, b, c, 1e-3, method, 0.1 * c, smooth),
+                                              (None, 0, 0, 0)), (0, None, None, None)))(ps, q, v, t)
+    (qa, va), (qb, vb) = run(plant.step), run(ffi_plant.step)
+    assert qb.shape == (4, 6, 7)
+    np.testing.assert_allclose(qb, qa, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(vb, va, rtol=0, atol=1e-11)
+    assert float(jnp.max(jnp.abs(vb - v[None]))) > 1e-4  # the step moved the arm
+
+
+def test_float32_is_close_to_float64():
+    p = _params()
+    p32 = jax.tree.map(lambda x: x.astype(jnp.float32), p)
+    rng = np.random.default_rng(1)
+    q, v, t = (rng.normal(size=(8, 7)) for _ in range(3))
+    ref = jax.vmap(lambda a, b, c: plant.step(p, a, b, c, 1e-3))(q, v, t)
+    out = jax.vmap(lambda a, b, c: ffi_plant.step(p32, a, b, c, 1e-3))(*(x.astype(np.float32) for x in (q, v, t)))
+    assert out[0].dtype == jnp.float32
+    np.testing.assert_allclose(out[1], ref[1], atol=2e-4 * (1 + float(jnp.max(jnp.abs(ref[1])))))
+
+
+def test_gradient_matches_finite_differences():
+    """Reverse mode (the XLA step's VJP) against central differences of the compiled step itself."""
+    p = _params()
+    rng = np.random.default_rng(2)
+    q, v, t = (jnp.asarray(rng.normal(size=7)) for _ in range(3))
+    w = jnp.asarray(rng.normal(size=(2, 7)))
+    loss = jax.jit(lambda q_, v_, t_, m_: sum(jnp.dot(w[i], x) for i, x in
+                                              enumerate(ffi_plant.step(p._replace(mass=m_), q_, v_, t_, 1e-2, "rk4", 0.0, 0.05))))
+    grads = jax.grad(loss, argnums=(0, 1, 2, 3))(q, v, t, p.mass)
+    eps = 1e-6
+    for arg, g in enumerate(grads):
+        x0 = (q, v, t, p.mass)[arg]
+        for j in range(7):
+            e = jnp.zeros(7).at[j].set(eps)
+            args_p = [q, v, t, p.mass]
+            args_m = list(args_p)
+            args_p[arg], args_m[arg] = x0 + e, x0 - e
+            fd = (loss(*args_p) - loss(*args_m)) / (2 * eps)
+            assert abs(float(g[j]) - float(fd)) <= 1e-6 * (1 + abs(float(fd))), f"argument {arg}, component {j}: {g[j]} vs {fd}"
+
+
+def test_rollout_with_ffi_backend_equals_native():
+    """Half a second of the closed loop. With the exact sign(s) and sign(qd) the loop is
+    discontinuous, and the steps' 1e-15 differences flip a switching decision now and then
+    (measured: 2.7e-6 apart after 250 steps), so the loop here uses the boundary layer and the
+    smooth friction: then it is Lipschitz and the rollouts must agree to rounding."""
+    p = _params()
+    ctrl = mj.get_controller("NCFPIDSMC")
+    g = mj.paper_gains()
+    ref = hand_to_mouth()
+    cfg = mj.LoopConfig(mode="sampled", substeps=2, disturbance_sigma=0.5, friction_smooth=0.01)
+    opts = mj.ControlOptions(sign="tanh")
+    key = jax.random.key(0)
+    a = mj.rollout(p, p, ctrl, g, ref, 0.5, key, cfg=cfg, options=opts)
+    b = mj.rollout(p, p, ctrl, g, ref, 0.5, key, cfg=cfg, options=opts, backend="ffi")
+    np.testing.assert_allclose(b.q, a.q, atol=1e-10)
+    assert float(jnp.max(jnp.abs(a.q))) > 1e-2
+    with pytest.raises(ValueError, match="continuous"):
+        mj.rollout(p, p, ctrl, g, ref, 0.1, key, cfg=mj.LoopConfig(mode="continuous"), backend="ffi")
+
+
+def test_bad_inputs_are_refused():
+    p = _params()
+    z = jnp.zeros(7)
+    with pytest.raises(ValueError, match="q has shape"):
+        ffi_plant.step(p, jnp.zeros((2, 7)), z, z, 1e-3)
+    with pytest.raises(ValueError, match="method"):
+        ffi_plant.step(p, z, z, z, 1e-3, method="rk45")
+    with pytest.raises(TypeError, match="h must be a Python number"):
+        jax.jit(lambda h: ffi_plant.step(p, z, z, z, h))(1e-3)
+    with pytest.raises(TypeError, match="float32 or float64"):
+        ffi_plant.step(p, jnp.zeros(7, jnp.int32), z, z, 1e-3)
+
+
+def test_missing_compiler_is_reported(monkeypatch, tmp_path):
+    monkeypatch.setenv("CXX", "no-such-compiler-xyz")
+    monkeypatch.setenv("MARSE_JAX_CACHE", str(tmp_path))
+    with pytest.raises(RuntimeError, match="no-such-compiler-xyz.*backend='native'"):
+        ffi_plant.library_path()
+    assert list(tmp_path.iterdir()) == []  # nothing half-built left behind
