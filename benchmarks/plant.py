@@ -2,7 +2,10 @@
 
 Prints steps/s for batch 1 and 1024 of our step and of `mujoco.rollout` on the MJCF of the same
 arm (same integrator, same time step), run in the same process, with compile time apart, and
-the ratio ours / MuJoCo. Run on one core for the single-core figures:
+the ratio ours / MuJoCo. Two forms of ours, each in float64 and float32: "xla", `marse_jax.step`
+(the jnp dynamics compiled by XLA), and "ffi", `marse_jax.ffi_plant.step` (the same model in
+C++, one custom call inside the same scan; CPU only, skipped on a GPU). Run on one core for the
+single-core figures:
 
     taskset -c 0 .venv/bin/python benchmarks/plant.py            # CPU, one core
     .venv/bin/python benchmarks/plant.py --json results/bench/plant_cpu.json
@@ -25,16 +28,19 @@ import marse_jax as mj  # noqa: E402
 from tuning.config import atomic_write  # noqa: E402
 
 
-def bench_ours(params, batch, n_steps, method, dtype, repeats=3):
+def bench_ours(params, batch, n_steps, method, dtype, repeats=3, impl="xla"):
     p = jax.tree.map(lambda x: x.astype(dtype), mj.ideal(params))
     h = 1e-3
     tau = jnp.zeros((batch, 7), dtype)
     q0 = jnp.tile(jnp.array([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2], dtype), (batch, 1))
     qd0 = jnp.zeros_like(q0)
-    stepper = jax.vmap(lambda q, qd, u: mj.step(p, q, qd, u, h, method=method))
+    from marse_jax import ffi_plant
+
+    one = lambda q, qd, u: (mj.step if impl == "xla" else ffi_plant.step)(p, q, qd, u, h, method=method)
+    stepper = jax.vmap(one)
     if batch == 1:  # one rollout: no batch axis at all (what a single simulation runs)
         tau, q0, qd0 = tau[0], q0[0], qd0[0]
-        stepper = lambda q, qd, u: mj.step(p, q, qd, u, h, method=method)
+        stepper = one
 
     def run(q, qd):
         def body(c, _):
@@ -92,17 +98,24 @@ def main(argv=None):
     print(f"# plant step benchmark: {args.method}, h = 1 ms, {args.steps} steps per rollout")
     print(f"# jax {jax.__version__} on {jax.devices()[0].platform} ({jax.devices()[0].device_kind}), "
           f"{cores} usable core(s), {platform.processor() or platform.machine()}")
+    from marse_jax import ffi_plant
+
+    impls = ["xla"] + (["ffi"] if ffi_plant.available()[0] else [])
+    if len(impls) == 1:
+        print(f"# ffi step skipped: {ffi_plant.available()[1]}")
     rows = []
     for batch in args.batches:
         n = max(args.steps // max(1, batch // 64), 50)  # keep large batches short
         ref = bench_mujoco(params, batch, n, mj_integrator, nthread=1 if batch == 1 else cores)
         row = {"batch": batch, "steps": n, "mujoco": ref}
         line = f"batch {batch:6d}: MuJoCo C {ref['steps_per_s']:10.3e} steps/s ({ref['threads']} thr)"
-        for dtype in (jnp.float64, jnp.float32):
-            r = bench_ours(params, batch, n, args.method, dtype)
-            row[jnp.dtype(dtype).name] = r
-            line += (f" | ours {jnp.dtype(dtype).name} {r['steps_per_s']:10.3e} steps/s "
-                     f"(x{r['steps_per_s'] / ref['steps_per_s']:.2f}, compile {r['compile_s']:.2f} s)")
+        for impl in impls:
+            for dtype in (jnp.float64, jnp.float32):
+                r = bench_ours(params, batch, n, args.method, dtype, impl=impl)
+                name = jnp.dtype(dtype).name
+                row[name if impl == "xla" else f"ffi_{name}"] = r
+                line += (f"\n    ours {impl} {name} {r['steps_per_s']:10.3e} steps/s "
+                         f"(x{r['steps_per_s'] / ref['steps_per_s']:.2f} MuJoCo C, compile {r['compile_s']:.2f} s)")
         print(line, flush=True)
         rows.append(row)
     if args.json:

@@ -91,13 +91,14 @@ def test_float32_is_close_to_float64():
 
 
 def test_gradient_matches_finite_differences():
-    """Reverse mode (the XLA step's VJP) against central differences of the compiled step itself."""
+    """Reverse mode (the XLA step's VJP) against central differences of the compiled step itself
+    (Euler: the same custom VJP as RK4, and a quarter of its compile time)."""
     p = _params()
     rng = np.random.default_rng(2)
     q, v, t = (jnp.asarray(rng.normal(size=7)) for _ in range(3))
     w = jnp.asarray(rng.normal(size=(2, 7)))
     loss = jax.jit(lambda q_, v_, t_, m_: sum(jnp.dot(w[i], x) for i, x in
-                                              enumerate(ffi_plant.step(p._replace(mass=m_), q_, v_, t_, 1e-2, "rk4", 0.0, 0.05))))
+                                              enumerate(ffi_plant.step(p._replace(mass=m_), q_, v_, t_, 1e-2, "euler", 0.0, 0.05))))
     grads = jax.grad(loss, argnums=(0, 1, 2, 3))(q, v, t, p.mass)
     eps = 1e-6
     for arg, g in enumerate(grads):
