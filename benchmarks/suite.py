@@ -8,6 +8,8 @@ Euler with --integrator euler: MuJoCo's default; every column then uses it).
     GL sums in blocks of --gl-block steps (default 64; 0: one ring-buffer sum per step),
     vmapped over the batch (noise seeds), on the default JAX device;
   * ours-mjx: the same rollout with backend="mjx" (the plant stepped by mjx.step);
+  * ours-ffi: the same rollout with backend="ffi" (the plant stepped by the C++ step of
+    marse_jax.ffi_plant; CPU only, left out on a GPU);
   * mjx-pd: the same arm (to_mjcf) under MJX, a plain joint PD, mjx.step (RK4) in a lax.scan, vmapped;
   * mujoco-c: the same arm with MuJoCo position actuators (the same PD in C), mujoco.rollout on all
     CPU threads, open-loop reference as ctrl;
@@ -221,7 +223,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=256, help="arm-steps per rollout (a multiple of --gl-block: the loop pads to whole blocks)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx mjx mujoco numpy")
+    ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx ours-ffi mjx mujoco numpy")
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"], help="plant step of ours (and of MuJoCo, MJX)")
     ap.add_argument("--gl-block", type=int, default=64, help="ControlOptions.gl_block of ours (0: one ring-buffer GL sum per step)")
     ap.add_argument("--peak-flops", type=float)
@@ -242,7 +244,10 @@ def main(argv=None):
     peak_bw = args.peak_bw or ((3.35e12 if "H100" in dev.device_kind else 4.8e12) if gpu else None)
     print(f"device {dev.device_kind} ({dev.platform}), {args.dtype}, {args.steps} arm-steps per rollout, {os.cpu_count()} CPU threads, "
           f"{args.integrator}, gl_block {args.gl_block}")
-    print(f"{'batch':>7} | {'ours':>10} {'(compile)':>9} | {'ours-mjx':>10} {'(compile)':>9} | {'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} | roofline")
+    if gpu and "ours-ffi" not in args.skip:
+        args.skip.append("ours-ffi")  # the ffi plant is a CPU kernel
+    print(f"{'batch':>7} | {'ours':>10} {'(compile)':>9} | {'ours-mjx':>10} {'(compile)':>9} | {'ours-ffi':>10} {'(compile)':>9} | "
+          f"{'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} {'ffi/C':>7} | roofline")
     rows = []
     np_rate = None if "numpy" in args.skip else numpy_loop(min(args.steps, 2000))
     for B in args.batches:
@@ -257,6 +262,9 @@ def main(argv=None):
         if "ours-mjx" not in args.skip:
             c, r, _ = ours(B, args.steps, dtype, args.reps, backend="mjx", integrator=args.integrator, gl_block=args.gl_block)
             row.update(ours_mjx_steps_per_s=r, ours_mjx_compile_s=c)
+        if "ours-ffi" not in args.skip:
+            c, r, _ = ours(B, args.steps, dtype, args.reps, backend="ffi", integrator=args.integrator, gl_block=args.gl_block)
+            row.update(ours_ffi_steps_per_s=r, ours_ffi_compile_s=c)
         if "mjx" not in args.skip:
             c, r = mjx_pd(B, args.steps, dtype, args.reps)
             row.update(mjx_pd_steps_per_s=r, mjx_pd_compile_s=c)
@@ -270,9 +278,9 @@ def main(argv=None):
         roof = f"{100 * row['roofline_fraction']:.1f} % of {row['roofline_steps_per_s']:.3g}" if "roofline_fraction" in row else (
             f"{cost['flops']:.3g} FLOP, {cost['bytes']:.3g} B per step" if g("ours_cost_per_step") else "")
         print(f"{B:7d} | {fmt(g('ours_steps_per_s'))} {g('ours_compile_s') or 0:9.1f} | {fmt(g('ours_mjx_steps_per_s'))} "
-              f"{g('ours_mjx_compile_s') or 0:9.1f} | {fmt(g('mjx_pd_steps_per_s'))} "
+              f"{g('ours_mjx_compile_s') or 0:9.1f} | {fmt(g('ours_ffi_steps_per_s'))} {g('ours_ffi_compile_s') or 0:9.1f} | {fmt(g('mjx_pd_steps_per_s'))} "
               f"{g('mjx_pd_compile_s') or 0:9.1f} | {fmt(g('mujoco_c_steps_per_s'))} | {ratio(g('ours_steps_per_s'), g('mjx_pd_steps_per_s'))} "
-              f"{ratio(g('ours_steps_per_s'), g('mujoco_c_steps_per_s')):>7} | {roof}", flush=True)
+              f"{ratio(g('ours_steps_per_s'), g('mujoco_c_steps_per_s')):>7} {ratio(g('ours_ffi_steps_per_s'), g('mujoco_c_steps_per_s')):>7} | {roof}", flush=True)
     if np_rate:
         print(f"numpy loop over mj_step (one arm, Python): {np_rate:.3g} arm-steps/s")
     out = {"device": f"{dev.device_kind} ({dev.platform})", "dtype": args.dtype, "steps": args.steps, "cpu_threads": os.cpu_count(),

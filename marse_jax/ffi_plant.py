@@ -68,7 +68,14 @@ def library_path() -> Path:
     out = cache / f"plant_step-{key}.so"
     if out.exists():
         return out
-    cache.mkdir(parents=True, exist_ok=True)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:  # a read-only home: build under the temporary directory instead
+        cache = Path(tempfile.gettempdir()) / "marse_jax"
+        cache.mkdir(parents=True, exist_ok=True)
+        out = cache / out.name
+        if out.exists():
+            return out
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
     os.close(fd)
     try:
@@ -87,6 +94,9 @@ def _register() -> None:
     lib = ctypes.cdll.LoadLibrary(str(library_path()))
     for sym, name in (("MarsePlantStepF64", _TARGETS[jnp.dtype(jnp.float64)]), ("MarsePlantStepF32", _TARGETS[jnp.dtype(jnp.float32)])):
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
+        # Each arm is independent: under a sharded batch XLA may split the call along the batch
+        # dimensions (without this it all-gathers the batch and runs all of it on every device).
+        jax.ffi.register_ffi_target_as_batch_partitionable(name)
 
 
 def available() -> tuple[bool, str]:
@@ -116,7 +126,7 @@ def _call(params, q, qd, tau, ext, h, method, smooth):
     dt = q.dtype
     ops = [pack_params(params, dt), q, qd, tau, ext]  # one arm each; vmap adds the batch dimensions
     out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 2
-    return tuple(jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="expand_dims")(
+    return tuple(jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="broadcast_all")(
         *ops, h=np.float64(h), method=np.int64(plant.METHODS.index(method)), smooth=np.float64(smooth)))
 
 

@@ -1,7 +1,7 @@
 """`marse-mc`: Monte-Carlo robustness of a gain set over draws of the person, the plant and the noise.
 
     marse-mc --gains FILE.toml [--controller NAME] [--seeds N] [--duration S] [--mode sampled|continuous]
-             [--backend native|mjx] [--chunk C] [--dtype float64|float32] [--out DIR]
+             [--backend native|mjx|ffi] [--chunk C] [--dtype float64|float32] [--out DIR]
 
 Each draw i (from ``fold_in(PRNGKey(seed), i)``, so a draw does not depend on chunking or sharding):
   * body mass of the person, uniform in --body-mass (anthropometric arm on the links, Winter);
@@ -95,7 +95,9 @@ def make_chunk_fn(setup: Setup):
 
     from .loop import rollout
     from .metrics import compute_metrics
-    from .sharding import shard_batch
+    from jax.sharding import PartitionSpec
+
+    from .sharding import batch_mesh, shard_batch
 
     def per_draw(d, plant, nominal, mjx_model):
         tr = rollout(plant, nominal, setup.controller, setup.gains, setup.reference, setup.duration, d.key,
@@ -106,11 +108,23 @@ def make_chunk_fn(setup: Setup):
         out.update(diverged=tr.diverged, diverged_time=tr.diverged_time, diverged_joint=tr.diverged_joint)
         return out
 
+    def local(draws):
+        plant, nominal = _plants(setup.robot, draws, setup.nominal_mass)
+        return jax.vmap(lambda d, p, n: per_draw(d, p, n, None))(draws, plant, nominal)
+
     def chunk(draws, mjx_models):
+        if mjx_models is None:
+            # Every draw is independent: each device runs its slice of the chunk (shard_map, no
+            # communication). A sharding constraint instead would leave the split to XLA's
+            # partitioner, which replicates what it cannot split -- the ffi backend's custom
+            # call: every device then ran the whole chunk (measured in the compiled HLO).
+            mesh = batch_mesh()
+            if mesh.devices.size == 1 or draws.key.shape[0] % mesh.devices.size:
+                return local(draws)
+            spec = PartitionSpec("batch")
+            return jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(draws)
         draws = shard_batch(draws)
         plant, nominal = _plants(setup.robot, draws, setup.nominal_mass)
-        if mjx_models is None:
-            return jax.vmap(lambda d, p, n: per_draw(d, p, n, None))(draws, plant, nominal)
         return jax.vmap(per_draw)(draws, plant, nominal, shard_batch(mjx_models))
 
     return jax.jit(chunk)
@@ -276,7 +290,8 @@ def _parse(argv):
     ap.add_argument("--seeds", type=int, default=256, help="number of draws")
     ap.add_argument("--duration", type=float, default=2.0, help="s per rollout")
     ap.add_argument("--mode", default="sampled", choices=["sampled", "continuous"])
-    ap.add_argument("--backend", default="native", choices=["native", "mjx"])
+    ap.add_argument("--backend", default="native", choices=["native", "mjx", "ffi"],
+                    help="plant dynamics: native (our jnp code), mjx (MuJoCo MJX), ffi (our model in C++, CPU, sampled mode)")
     ap.add_argument("--reference", default="hand_to_mouth", choices=["hand_to_mouth", "sine"])
     ap.add_argument("--control-rate", type=float, default=1000.0)
     ap.add_argument("--substeps", type=int, default=2)
@@ -318,6 +333,8 @@ def _check(args):
         bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
     if args.gl_block < 0:
         bad("gl-block", f"{args.gl_block}", "give 0 (per-step GL sums) or a block of >= 1 steps")
+    if args.backend == "ffi" and args.mode != "sampled":
+        bad("backend", "ffi steps the sampled-data loop's plant", "use --mode sampled, or --backend native for the continuous mode")
 
 
 def main(argv=None):

@@ -61,7 +61,7 @@ def run_mode(mode: str, duration: float, log=print, backend="native"):
                                 substeps=PLANT_SUBSTEPS, disturbance_sigma=sigma)
             t0 = time.perf_counter()
             f = jax.jit(lambda pl, nom, g, key: mj.rollout(pl, nom, ctrl, g, ref, duration, key, cfg=cfg, backend=backend,
-                                                          mjx_model=None if backend == "native" else mjx_model(cfg)))
+                                                          mjx_model=mjx_model(cfg) if backend == "mjx" else None))
             tr = jax.tree.map(np.asarray, f(plant, nominal, gains, jax.random.PRNGKey(SEED)))
             key = f"{name}/{case}"
             trajs[key] = tr

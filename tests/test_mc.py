@@ -35,6 +35,12 @@ def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     for k in ("rmse", "peak_torque"):
         for stat in ("mean", "p50", "p95", "max"):
             np.testing.assert_allclose(four[k][stat], one[k][stat], rtol=1e-9)
+    # The compiled plant (backend ffi, its custom call partitioned over the 4 devices by XLA) gives
+    # the same per-draw results (measured 9e-14 apart: 0.1 s is too short for the exact sign(s) to
+    # flip on the plants' rounding-level differences, which it does over longer runs).
+    _, df = _run(tmp_path / "ffi", 4, 1, ["--backend", "ffi"])
+    for k in ("rmse", "peak_torque", "max_abs_error"):
+        np.testing.assert_allclose(df[k], d1[k], rtol=1e-9, atol=1e-12)
     # The summary is the draws' statistics (recomputed here from draws.npz).
     ok = ~d1["diverged"].astype(bool)
     np.testing.assert_allclose(one["rmse"]["p95"], np.percentile(d1["rmse"][ok], 95, axis=0), rtol=1e-12)
@@ -46,6 +52,7 @@ def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     (["--body-mass", "80", "50"], "--body-mass"),
     (["--model-error", "1.5"], "--model-error"),
     (["--gl-block", "-1"], "--gl-block"),
+    (["--backend", "ffi", "--mode", "continuous"], "--backend"),
     (["--gains", "/nonexistent.toml"], "does not exist"),
 ])
 def test_bad_arguments_are_refused_and_nothing_written(tmp_path, capsys, args, key):
