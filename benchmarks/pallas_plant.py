@@ -89,9 +89,28 @@ def _rk4(P, q, v, f, h):
     return [q[j] + h * aq[j] for j in range(N_JOINTS)], [v[j] + h * av[j] for j in range(N_JOINTS)]
 
 
-def make_step(params: ArmParams, h: float, block: int = 128, interpret: bool | None = None, num_warps: int = 4):
+def _rk4_loop(P, q, v, f, h):
+    """_rk4 with the four stages as a loop (one copy of the dynamics in the kernel, not four:
+    a quarter of the code for Triton to compile)."""
+    z = [jnp.zeros_like(q[0])] * N_JOINTS
+
+    def stage(i, c):
+        kq, kv, aq, av = c
+        ci = jnp.where(i == 0, 0.0, jnp.where(i == 3, 1.0, 0.5)).astype(q[0].dtype)
+        bi = jnp.where((i == 0) | (i == 3), 1 / 6, 2 / 6).astype(q[0].dtype)
+        nq = [v[j] + ci * h * kv[j] for j in range(N_JOINTS)]
+        nv = _acceleration(P, [q[j] + ci * h * kq[j] for j in range(N_JOINTS)], nq, f)
+        return nq, nv, [aq[j] + bi * nq[j] for j in range(N_JOINTS)], [av[j] + bi * nv[j] for j in range(N_JOINTS)]
+
+    _, _, aq, av = jax.lax.fori_loop(0, 4, stage, (z, z, z, z))
+    return [q[j] + h * aq[j] for j in range(N_JOINTS)], [v[j] + h * av[j] for j in range(N_JOINTS)]
+
+
+def make_step(params: ArmParams, h: float, block: int = 128, interpret: bool | None = None, num_warps: int = 4,
+              loop_stages: bool = False):
     """(q, v, f) -> (q', v') for batches of shape (B, 7), one RK4 step of ``h`` as one Pallas
-    kernel (Triton lowering); f = tau - external. ``interpret`` defaults to True off a GPU."""
+    kernel (Triton lowering); f = tau - external. ``interpret`` defaults to True off a GPU.
+    ``loop_stages``: the RK4 stages as a loop inside the kernel instead of unrolled."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt  # the Triton lowering (Mosaic GPU's lacks sqrt here)
 
@@ -101,7 +120,7 @@ def make_step(params: ArmParams, h: float, block: int = 128, interpret: bool | N
 
     def kernel(q_ref, v_ref, f_ref, qo_ref, vo_ref):
         rows = lambda r: [r[j, :] for j in range(N_JOINTS)]
-        q1, v1 = _rk4(P, rows(q_ref), rows(v_ref), rows(f_ref), h)
+        q1, v1 = (_rk4_loop if loop_stages else _rk4)(P, rows(q_ref), rows(v_ref), rows(f_ref), h)
         for j in range(N_JOINTS):
             qo_ref[j, :] = q1[j]
             vo_ref[j, :] = v1[j]
@@ -131,6 +150,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, nargs="+", default=[4096, 262144])
     ap.add_argument("--steps", type=int, default=256)
     ap.add_argument("--block", type=int, default=128)
+    ap.add_argument("--loop-stages", action="store_true", help="RK4 stages as a loop inside the kernel (less code to compile)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     import marse_jax as mj
@@ -139,7 +159,7 @@ def main(argv=None):
 
     p32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), mj.add_human_arm(mj.etsmarse_params(), 75.0))
     h = 1e-3
-    fused = make_step(p32, h, args.block)
+    fused = make_step(p32, h, args.block, loop_stages=args.loop_stages)
     xla = jax.vmap(lambda q, v, f: plant.step(p32, q, v, f, h, "rk4"))
     rows = []
     for B in args.batch:
@@ -148,6 +168,7 @@ def main(argv=None):
         row = {"batch": B}
         finals = {}
         for name, st in (("xla", xla), ("pallas", fused)):
+            print(f"# batch {B}, {name}: compiling", flush=True)  # a run cut off by a time limit shows where
             run = jax.jit(lambda q, st=st: jax.lax.scan(lambda c, _: (st(*c, f), None), (q, jnp.zeros_like(q)), None, length=args.steps)[0])
             t = time.perf_counter()
             finals[name] = jax.block_until_ready(run(q0))
@@ -159,6 +180,7 @@ def main(argv=None):
                 best = min(best, time.perf_counter() - t)
             row[f"{name}_steps_per_s"] = B * args.steps / best
             row[f"{name}_compile_s"] = first - best
+            print(f"# batch {B}, {name}: {row[f'{name}_steps_per_s']:.3g} steps/s, compile {first - best:.1f} s", flush=True)
         row["max_abs_diff_q"] = float(jnp.max(jnp.abs(finals["xla"][0] - finals["pallas"][0])))
         row["ratio"] = row["pallas_steps_per_s"] / row["xla_steps_per_s"]
         rows.append(row)

@@ -46,10 +46,11 @@ def test_pallas_plant_step_equals_plant_step():
     rng = np.random.default_rng(3)
     B = 70
     q, v, f = (jnp.asarray(x) for x in (rng.uniform(-1, 1, (B, 7)), rng.normal(size=(B, 7)), 3 * rng.normal(size=(B, 7))))
-    q1, v1 = jax.jit(make_step(p, 1e-3, block=32))(q, v, f)
     rq, rv = jax.vmap(lambda a, b, c: plant.step(p, a, b, c, 1e-3, "rk4"))(q, v, f)
-    np.testing.assert_allclose(q1, rq, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(v1, rv, rtol=0, atol=1e-12)
+    for loop_stages in (False, True):
+        q1, v1 = jax.jit(make_step(p, 1e-3, block=32, loop_stages=loop_stages))(q, v, f)
+        np.testing.assert_allclose(q1, rq, rtol=0, atol=1e-13, err_msg=f"loop_stages={loop_stages}")
+        np.testing.assert_allclose(v1, rv, rtol=0, atol=1e-12, err_msg=f"loop_stages={loop_stages}")
     with pytest.raises(ValueError, match="concrete"):
         jax.jit(lambda m: make_step(p._replace(mass=m), 1e-3))(p.mass)
 
@@ -61,5 +62,7 @@ def test_pallas_plant_step_lowers_for_a_gpu():
 
     p = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), mj.add_human_arm(mj.etsmarse_params(), 75.0))
     q = jnp.zeros((256, 7), jnp.float32)
-    text = jax.jit(make_step(p, 1e-3, interpret=False)).trace(q, q, q).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text
+    for loop_stages in (False, True):
+        text = jax.jit(make_step(p, 1e-3, interpret=False, loop_stages=loop_stages)).trace(q, q, q).lower(
+            lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text
