@@ -125,7 +125,12 @@ def test_passive_arm_conserves_energy_rk4():
     assert d2 / d1 > 8.0, f"drift does not shrink like a 4th-order error: {d2:.3e} -> {d1:.3e}"
 
 
-def test_semi_implicit_euler_and_rk4_match_mujoco_integrators():
+@pytest.mark.parametrize("impl", ["xla", "ffi"])
+def test_semi_implicit_euler_and_rk4_match_mujoco_integrators(impl):
+    """500 steps against MuJoCo's own Euler and RK4; "ffi" is the compiled step (ffi_plant)."""
+    from marse_jax import ffi_plant
+
+    step = mj.step if impl == "xla" else ffi_plant.step
     p = mj.ideal(_params(True))
     tau = jnp.array([1.0, -2.0, 0.5, 1.0, 0.1, -0.2, 0.05])
     q0, qd0 = np.array([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2]), np.zeros(7)
@@ -134,7 +139,7 @@ def test_semi_implicit_euler_and_rk4_match_mujoco_integrators():
         d = mujoco.MjData(m)
         d.qpos[:], d.qvel[:], d.qfrc_applied[:] = q0, qd0, tau
         q, qd = jnp.asarray(q0), jnp.asarray(qd0)
-        stepper = jax.jit(lambda q, qd: mj.step(p, q, qd, tau, 1e-3, method=ours))
+        stepper = jax.jit(lambda q, qd: step(p, q, qd, tau, 1e-3, method=ours))
         for _ in range(500):
             mujoco.mj_step(m, d)
             q, qd = stepper(q, qd)

@@ -1,6 +1,7 @@
 """The compiled plant step (marse_jax.ffi_plant, C++ through XLA's FFI) against MuJoCo, the XLA
 step it replaces, and finite differences. Its mass matrix is a composite-rigid-body algorithm that
-the XLA code does not have, so MuJoCo's M and bias forces are the reference for it."""
+the XLA code does not have, so MuJoCo's M and bias forces are the reference for it. Its Euler and RK4 against
+MuJoCo's integrators: tests/test_dynamics.py."""
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -41,24 +42,6 @@ def test_equation_of_motion_matches_mujoco_at_random_states():
         worst = max(worst, np.max(np.abs(resid)) / (1 + np.max(np.abs(taus[k]))))
     # qdd is recovered from a difference of velocities rounded at ~1e-16 * |v|, divided by h = 1e-3
     assert worst < 1e-9, f"M qdd + bias - tau: largest residual {worst:.2e}"
-
-
-def test_integrators_match_mujoco():
-    """500 steps of semi-implicit Euler and of RK4 against MuJoCo's own, frictionless arm."""
-    p = mj.ideal(mj.add_human_arm(mj.etsmarse_params(), 75.0))
-    tau = jnp.array([1.0, -2.0, 0.5, 1.0, 0.1, -0.2, 0.05])
-    q0, qd0 = np.array([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2]), np.zeros(7)
-    for ours, theirs in (("euler", "Euler"), ("rk4", "RK4")):
-        m = mujoco.MjModel.from_xml_string(mj.to_mjcf(p, integrator=theirs))
-        d = mujoco.MjData(m)
-        d.qpos[:], d.qvel[:], d.qfrc_applied[:] = q0, qd0, tau
-        stepper = jax.jit(lambda q, qd: ffi_plant.step(p, q, qd, tau, 1e-3, method=ours))
-        q, qd = jnp.asarray(q0), jnp.asarray(qd0)
-        for _ in range(500):
-            mujoco.mj_step(m, d)
-            q, qd = stepper(q, qd)
-        np.testing.assert_allclose(q, d.qpos, atol=1e-9, err_msg=f"{ours} positions vs MuJoCo {theirs}")
-        np.testing.assert_allclose(qd, d.qvel, atol=1e-8, err_msg=f"{ours} velocities vs MuJoCo {theirs}")
 
 
 @pytest.mark.parametrize("method", ["euler", "rk4"])
