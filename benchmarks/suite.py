@@ -250,6 +250,13 @@ def main(argv=None):
           f"{'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} {'ffi/C':>7} | roofline")
     rows = []
     np_rate = None if "numpy" in args.skip else numpy_loop(min(args.steps, 2000))
+
+    def write(rows):
+        out = {"device": f"{dev.device_kind} ({dev.platform})", "dtype": args.dtype, "steps": args.steps, "cpu_threads": os.cpu_count(),
+               "integrator": args.integrator, "gl_block": args.gl_block, "batches_asked": args.batches,
+               "numpy_loop_steps_per_s": np_rate, "peak_flops": peak_flops, "peak_bw": peak_bw, "rows": rows}
+        if args.json:
+            atomic_write(args.json, json.dumps(out, indent=1))
     for B in args.batches:
         row = {"batch": B}
         if "ours" not in args.skip:
@@ -281,13 +288,9 @@ def main(argv=None):
               f"{g('ours_mjx_compile_s') or 0:9.1f} | {fmt(g('ours_ffi_steps_per_s'))} {g('ours_ffi_compile_s') or 0:9.1f} | {fmt(g('mjx_pd_steps_per_s'))} "
               f"{g('mjx_pd_compile_s') or 0:9.1f} | {fmt(g('mujoco_c_steps_per_s'))} | {ratio(g('ours_steps_per_s'), g('mjx_pd_steps_per_s'))} "
               f"{ratio(g('ours_steps_per_s'), g('mujoco_c_steps_per_s')):>7} {ratio(g('ours_ffi_steps_per_s'), g('mujoco_c_steps_per_s')):>7} | {roof}", flush=True)
+        write(rows)  # after every row: a run cut off by a time limit keeps the batches it finished
     if np_rate:
         print(f"numpy loop over mj_step (one arm, Python): {np_rate:.3g} arm-steps/s")
-    out = {"device": f"{dev.device_kind} ({dev.platform})", "dtype": args.dtype, "steps": args.steps, "cpu_threads": os.cpu_count(),
-           "integrator": args.integrator, "gl_block": args.gl_block,
-           "numpy_loop_steps_per_s": np_rate, "peak_flops": peak_flops, "peak_bw": peak_bw, "rows": rows}
-    if args.json:
-        atomic_write(args.json, json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":
