@@ -5,8 +5,10 @@
 but the arithmetic runs in ``csrc/plant_step.cc``: straight-line C++ with the bias forces by
 Newton-Euler, M(q) by the composite-rigid-body algorithm and a Cholesky solve. It is one
 ``custom_call`` inside the jitted graph, so it composes with ``jit``, ``vmap`` (any operand may be
-batched, parameters included) and ``lax.scan``; reverse mode is the VJP of the XLA step
-(:func:`marse_jax.plant.step`), recomputed from the saved inputs.
+batched, parameters included) and ``lax.scan``. Reverse mode is compiled too: the adjoint of the
+step with respect to q, qd, tau and external (``step_vjp`` in the C++); the parameters' cotangent
+comes from the XLA step's VJP (:func:`marse_jax.plant.step`), which JAX leaves out when the
+parameters are not differentiated.
 
 Why: XLA:CPU compiles our scalar dynamics into ~50 fusions per forward-dynamics evaluation and
 duplicates shared subexpressions into each, so the XLA RK4 step costs ~12 us on one core where
@@ -40,6 +42,7 @@ SOURCE = Path(__file__).with_name("csrc") / "plant_step.cc"
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
 N_PACKED = N_JOINTS * 19 + 3  # kParams of plant_step.cc
 _TARGETS = {jnp.dtype(jnp.float64): "marse_plant_step_f64", jnp.dtype(jnp.float32): "marse_plant_step_f32"}
+_VJP_TARGETS = {jnp.dtype(jnp.float64): "marse_plant_step_vjp_f64", jnp.dtype(jnp.float32): "marse_plant_step_vjp_f32"}
 
 
 def _cpu_id() -> str:
@@ -92,7 +95,9 @@ def library_path() -> Path:
 @functools.lru_cache(maxsize=None)
 def _register() -> None:
     lib = ctypes.cdll.LoadLibrary(str(library_path()))
-    for sym, name in (("MarsePlantStepF64", _TARGETS[jnp.dtype(jnp.float64)]), ("MarsePlantStepF32", _TARGETS[jnp.dtype(jnp.float32)])):
+    f64, f32 = jnp.dtype(jnp.float64), jnp.dtype(jnp.float32)
+    for sym, name in (("MarsePlantStepF64", _TARGETS[f64]), ("MarsePlantStepF32", _TARGETS[f32]),
+                      ("MarsePlantStepVjpF64", _VJP_TARGETS[f64]), ("MarsePlantStepVjpF32", _VJP_TARGETS[f32])):
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
         # Each arm is independent: under a sharded batch XLA may split the call along the batch
         # dimensions (without this it all-gathers the batch and runs all of it on every device).
@@ -126,7 +131,15 @@ def _call(params, q, qd, tau, ext, h, method, smooth):
     dt = q.dtype
     ops = [pack_params(params, dt), q, qd, tau, ext]  # one arm each; vmap adds the batch dimensions
     out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 2
-    return tuple(jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="broadcast_all")(
+    return tuple(jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="expand_dims")(
+        *ops, h=np.float64(h), method=np.int64(plant.METHODS.index(method)), smooth=np.float64(smooth)))
+
+
+def _call_vjp(params, q, qd, tau, ext, gq, gqd, h, method, smooth):
+    dt = q.dtype
+    ops = [pack_params(params, dt), q, qd, tau, ext, jnp.asarray(gq, dt), jnp.asarray(gqd, dt)]
+    out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 3
+    return tuple(jax.ffi.ffi_call(_VJP_TARGETS[dt], out, vmap_method="expand_dims")(
         *ops, h=np.float64(h), method=np.int64(plant.METHODS.index(method)), smooth=np.float64(smooth)))
 
 
@@ -140,8 +153,15 @@ def _step_fwd(params, q, qd, tau, ext, h, method, smooth):
 
 
 def _step_bwd(h, method, smooth, res, g):
-    _, vjp = jax.vjp(lambda p, a, b, c, e: plant.step(p, a, b, c, h, method, e, smooth), *res)
-    return vjp(g)
+    # (q, qd, tau, external): the step's adjoint in C++ (step_vjp in plant_step.cc: the RK4 / Euler
+    # stages swept back, each acceleration by the implicit-function form with the Newton-Euler
+    # recursion's adjoint). The parameters: the XLA step's VJP -- when the parameters are not
+    # differentiated (the rollouts of tuning and Monte-Carlo runs), JAX drops that computation.
+    params, q, qd, tau, ext = res
+    qb, qdb, tnb = _call_vjp(params, q, qd, tau, ext, g[0], g[1], h, method, smooth)
+    _, vjp = jax.vjp(lambda p: plant.step(p, q, qd, tau, h, method, ext, smooth), params)
+    (pb,) = vjp(g)
+    return pb, qb, qdb, tnb, -tnb
 
 
 _step.defvjp(_step_fwd, _step_bwd)

@@ -73,26 +73,41 @@ def test_float32_is_close_to_float64():
     np.testing.assert_allclose(out[1], ref[1], atol=2e-4 * (1 + float(jnp.max(jnp.abs(ref[1])))))
 
 
-def test_gradient_matches_finite_differences():
-    """Reverse mode (the XLA step's VJP) against central differences of the compiled step itself
-    (Euler: the same custom VJP as RK4, and a quarter of its compile time)."""
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+@pytest.mark.parametrize("smooth", [0.0, 0.05])
+def test_gradient_matches_finite_differences(method, smooth):
+    """Reverse mode (the compiled adjoint for q, qd, tau, external; the XLA step's VJP for the
+    parameters, here the masses) against central differences of the compiled step itself."""
     p = _params()
     rng = np.random.default_rng(2)
-    q, v, t = (jnp.asarray(rng.normal(size=7)) for _ in range(3))
+    q, v, t, e = (jnp.asarray(rng.normal(size=7)) for _ in range(4))
     w = jnp.asarray(rng.normal(size=(2, 7)))
-    loss = jax.jit(lambda q_, v_, t_, m_: sum(jnp.dot(w[i], x) for i, x in
-                                              enumerate(ffi_plant.step(p._replace(mass=m_), q_, v_, t_, 1e-2, "euler", 0.0, 0.05))))
-    grads = jax.grad(loss, argnums=(0, 1, 2, 3))(q, v, t, p.mass)
+    loss = jax.jit(lambda q_, v_, t_, e_, m_: sum(jnp.dot(w[i], x) for i, x in
+                                                  enumerate(ffi_plant.step(p._replace(mass=m_), q_, v_, t_, 1e-2, method, e_, smooth))))
+    args = (q, v, t, e, p.mass)
+    argnums = (0, 1, 2, 3, 4) if method == "euler" else (0, 1, 2, 3)  # masses: the XLA VJP, compiled once
+    grads = jax.grad(loss, argnums=argnums)(*args)
     eps = 1e-6
-    for arg, g in enumerate(grads):
-        x0 = (q, v, t, p.mass)[arg]
+    for arg, g in zip(argnums, grads):
         for j in range(7):
-            e = jnp.zeros(7).at[j].set(eps)
-            args_p = [q, v, t, p.mass]
-            args_m = list(args_p)
-            args_p[arg], args_m[arg] = x0 + e, x0 - e
-            fd = (loss(*args_p) - loss(*args_m)) / (2 * eps)
+            hi, lo = list(args), list(args)
+            hi[arg], lo[arg] = args[arg].at[j].add(eps), args[arg].at[j].add(-eps)
+            fd = (loss(*hi) - loss(*lo)) / (2 * eps)
             assert abs(float(g[j]) - float(fd)) <= 1e-6 * (1 + abs(float(fd))), f"argument {arg}, component {j}: {g[j]} vs {fd}"
+
+
+def test_adjoint_equals_the_xla_vjp_batched():
+    """The compiled adjoint against autodiff of the XLA step, vmapped over 16 random states (Euler:
+    the XLA step's RK4 VJP takes half a minute to compile; RK4's adjoint has its FD test above)."""
+    p = _params()
+    rng = np.random.default_rng(5)
+    q, v, t, e, gq, gv = (jnp.asarray(rng.normal(size=(16, 7))) for _ in range(6))
+    for method in ("euler",):
+        def vjp(f):
+            return jax.jit(jax.vmap(lambda *a: jax.vjp(lambda q_, v_, t_, e_: f(p, q_, v_, t_, 1e-2, method, e_), *a[:4])[1]((a[4], a[5]))))
+        ref, out = vjp(plant.step)(q, v, t, e, gq, gv), vjp(ffi_plant.step)(q, v, t, e, gq, gv)
+        for r, o, name in zip(ref, out, ("q", "qd", "tau", "external")):
+            np.testing.assert_allclose(o, r, rtol=1e-10, atol=1e-12, err_msg=f"{method}: cotangent of {name}")
 
 
 def test_rollout_with_ffi_backend_equals_native():

@@ -57,21 +57,39 @@ inline void mtv(const T* R, const T* v, T* o) {  // R^T v
   for (int c = 0; c < 3; ++c) o[c] = R[c] * v[0] + R[3 + c] * v[1] + R[6 + c] * v[2];
 }
 
+// What stays fixed over a step: the parameters unpacked, cos / sin of the twists.
 template <typename T>
-void links_of(const T* P, const T* q, Link<T>* L) {
+struct Arm {
+  T ca[kN], sa[kN], off[kN], p[kN][3], c[kN][3], I[kN][9], m[kN], fv[kN], fc[kN], g[3];
+};
+
+template <typename T>
+void arm_of(const T* P, Arm<T>& A) {
   for (int i = 0; i < kN; ++i) {
     const T* l = P + kPerLink * i;
-    const T ca = std::cos(l[0]), sa = std::sin(l[0]);
-    const T th = q[i] + l[3];
+    A.ca[i] = std::cos(l[0]), A.sa[i] = std::sin(l[0]), A.off[i] = l[3];
+    A.p[i][0] = l[1], A.p[i][1] = -A.sa[i] * l[2], A.p[i][2] = A.ca[i] * l[2];
+    A.m[i] = l[4];
+    for (int k = 0; k < 3; ++k) A.c[i][k] = l[5 + k];
+    for (int k = 0; k < 9; ++k) A.I[i][k] = l[8 + k];
+    A.fv[i] = l[17], A.fc[i] = l[18];
+  }
+  for (int k = 0; k < 3; ++k) A.g[k] = P[kN * kPerLink + k];
+}
+
+template <typename T>
+void links_of(const Arm<T>& A, const T* q, Link<T>* L) {
+  for (int i = 0; i < kN; ++i) {
+    const T ca = A.ca[i], sa = A.sa[i];
+    const T th = q[i] + A.off[i];
     const T ct = std::cos(th), st = std::sin(th);
     T* R = L[i].R;
     R[0] = ct, R[1] = -st, R[2] = 0;
     R[3] = ca * st, R[4] = ca * ct, R[5] = -sa;
     R[6] = sa * st, R[7] = sa * ct, R[8] = ca;
-    L[i].p[0] = l[1], L[i].p[1] = -sa * l[2], L[i].p[2] = ca * l[2];
-    L[i].m = l[4];
-    for (int k = 0; k < 3; ++k) L[i].c[k] = l[5 + k];
-    for (int k = 0; k < 9; ++k) L[i].I[k] = l[8 + k];
+    for (int k = 0; k < 3; ++k) L[i].p[k] = A.p[i][k], L[i].c[k] = A.c[i][k];
+    L[i].m = A.m[i];
+    for (int k = 0; k < 9; ++k) L[i].I[k] = A.I[i][k];
   }
 }
 
@@ -176,51 +194,222 @@ void mass_matrix(const Link<T>* L, T M[kN][kN]) {
   }
 }
 
-// qdd = M^-1 (tau - F(qd) - E - bias), eq (3); tau_net = tau - E.
 template <typename T>
-void acceleration(const T* P, const T* q, const T* qd, const T* tau_net, T smooth, T* qdd) {
-  Link<T> L[kN];
-  links_of(P, q, L);
-  const T* g = P + kN * kPerLink;
-  T b[kN], M[kN][kN], rhs[kN];
-  bias(L, qd, g, b);
-  mass_matrix(L, M);
+void chol_solve(const T C[kN][kN], const T* b, T* x) {  // M x = b with M = C C^T, C lower
+  T y[kN];
   for (int i = 0; i < kN; ++i) {
-    const T* l = P + kPerLink * i;
-    const T s = smooth > 0 ? std::tanh(qd[i] / smooth) : T((qd[i] > 0) - (qd[i] < 0));
-    rhs[i] = tau_net[i] - (l[17] * qd[i] + l[18] * s) - b[i];
-  }
-  // Cholesky M = C C^T, lower triangle in place
-  for (int j = 0; j < kN; ++j) {
-    T s = M[j][j];
-    for (int k = 0; k < j; ++k) s -= M[j][k] * M[j][k];
-    M[j][j] = std::sqrt(s);
-    const T inv = T(1) / M[j][j];
-    for (int i = j + 1; i < kN; ++i) {
-      T t = M[i][j];
-      for (int k = 0; k < j; ++k) t -= M[i][k] * M[j][k];
-      M[i][j] = t * inv;
-    }
-  }
-  for (int i = 0; i < kN; ++i) {
-    T t = rhs[i];
-    for (int k = 0; k < i; ++k) t -= M[i][k] * rhs[k];
-    rhs[i] = t / M[i][i];
+    T t = b[i];
+    for (int k = 0; k < i; ++k) t -= C[i][k] * y[k];
+    y[i] = t / C[i][i];
   }
   for (int i = kN - 1; i >= 0; --i) {
-    T t = rhs[i];
-    for (int k = i + 1; k < kN; ++k) t -= M[k][i] * qdd[k];
-    qdd[i] = t / M[i][i];
+    T t = y[i];
+    for (int k = i + 1; k < kN; ++k) t -= C[k][i] * x[k];
+    x[i] = t / C[i][i];
+  }
+}
+
+template <typename T>
+inline T sign_of(T x, T smooth) {
+  return smooth > 0 ? std::tanh(x / smooth) : T((x > 0) - (x < 0));
+}
+
+// qdd = M^-1 (tau - F(qd) - E - bias), eq (3); tau_net = tau - E. Leaves the links in L and the
+// Cholesky factor of M (lower) in C, for the reverse pass.
+template <typename T>
+void acceleration(const Arm<T>& A, const T* q, const T* qd, const T* tau_net, T smooth, T* qdd, Link<T>* L, T C[kN][kN]) {
+  links_of(A, q, L);
+  T b[kN], rhs[kN];
+  bias(L, qd, A.g, b);
+  mass_matrix(L, C);
+  for (int i = 0; i < kN; ++i) rhs[i] = tau_net[i] - (A.fv[i] * qd[i] + A.fc[i] * sign_of(qd[i], smooth)) - b[i];
+  for (int j = 0; j < kN; ++j) {  // Cholesky M = C C^T in place (lower triangle)
+    T s = C[j][j];
+    for (int k = 0; k < j; ++k) s -= C[j][k] * C[j][k];
+    C[j][j] = std::sqrt(s);
+    const T inv = T(1) / C[j][j];
+    for (int i = j + 1; i < kN; ++i) {
+      T t = C[i][j];
+      for (int k = 0; k < j; ++k) t -= C[i][k] * C[j][k];
+      C[i][j] = t * inv;
+    }
+  }
+  chol_solve(C, rhs, qdd);
+}
+
+template <typename T>
+void acceleration(const Arm<T>& A, const T* q, const T* qd, const T* tau_net, T smooth, T* qdd) {
+  Link<T> L[kN];
+  T C[kN][kN];
+  acceleration(A, q, qd, tau_net, smooth, qdd, L, C);
+}
+
+// ---- reverse mode ------------------------------------------------------------------------------
+// Gradient of lam . ID(q, qd, qdd) with respect to q and qd (qdd held), ID = M qdd + C qd + G by the
+// Newton-Euler recursion of bias() with qdd: the forward recursion, then its adjoint swept back.
+template <typename T>
+void rnea_grad(const Link<T>* L, const T* qd, const T* qdd, const T* g, const T* lam, T* gq, T* gqd) {
+  // forward, keeping what the adjoint needs
+  T wp[kN][3], wdp[kN][3], win[kN][3], u[kN][3], w[kN][3], wd[kN][3], F[kN][3], f[kN][3], n[kN][3];
+  {
+    T w0[3] = {0, 0, 0}, wd0[3] = {0, 0, 0}, vd[3] = {-g[0], -g[1], -g[2]};
+    for (int i = 0; i < kN; ++i) {
+      const Link<T>& k = L[i];
+      T a[3], b[3], t[3], vdi[3];
+      for (int j = 0; j < 3; ++j) wp[i][j] = w0[j], wdp[i][j] = wd0[j];
+      cross(wd0, k.p, a);
+      cross(w0, k.p, t);
+      cross(w0, t, b);
+      for (int j = 0; j < 3; ++j) u[i][j] = a[j] + b[j] + vd[j];
+      mtv(k.R, u[i], vdi);
+      mtv(k.R, w0, win[i]);
+      w[i][0] = win[i][0], w[i][1] = win[i][1], w[i][2] = win[i][2] + qd[i];
+      T wdin[3];
+      mtv(k.R, wd0, wdin);
+      wd[i][0] = wdin[0] + win[i][1] * qd[i];
+      wd[i][1] = wdin[1] - win[i][0] * qd[i];
+      wd[i][2] = wdin[2] + qdd[i];
+      cross(wd[i], k.c, a);
+      cross(w[i], k.c, t);
+      cross(w[i], t, b);
+      for (int j = 0; j < 3; ++j) F[i][j] = k.m * (a[j] + b[j] + vdi[j]);
+      for (int j = 0; j < 3; ++j) w0[j] = w[i][j], wd0[j] = wd[i][j], vd[j] = vdi[j];
+    }
+    for (int i = kN - 1; i >= 0; --i) {
+      const Link<T>& k = L[i];
+      T Iw[3], Iwd[3], t[3];
+      mv(k.I, w[i], Iw);
+      mv(k.I, wd[i], Iwd);
+      cross(w[i], Iw, t);
+      for (int j = 0; j < 3; ++j) n[i][j] = Iwd[j] + t[j];
+      cross(k.c, F[i], t);
+      for (int j = 0; j < 3; ++j) n[i][j] += t[j], f[i][j] = F[i][j];
+      if (i < kN - 1) {
+        const Link<T>& ch = L[i + 1];
+        T fc[3], nc[3];
+        mv(ch.R, f[i + 1], fc);
+        mv(ch.R, n[i + 1], nc);
+        cross(ch.p, fc, t);
+        for (int j = 0; j < 3; ++j) n[i][j] += nc[j] + t[j], f[i][j] += fc[j];
+      }
+    }
+  }
+  // adjoint of the inward pass, parents first: nb, fb are the cotangents of n_i, f_i
+  T nb[kN][3], fb[kN][3], Rb[kN][9] = {};
+  for (int j = 0; j < 3; ++j) nb[0][j] = 0, fb[0][j] = 0;
+  for (int i = 0; i < kN; ++i) {
+    nb[i][2] += lam[i];
+    if (i < kN - 1) {
+      const Link<T>& ch = L[i + 1];
+      // n_i += R n_{i+1} + p x (R f_{i+1});  f_i += R f_{i+1}
+      T fcb[3], t[3];
+      cross(nb[i], ch.p, t);  // (p x)^T nb = nb x p
+      for (int j = 0; j < 3; ++j) fcb[j] = fb[i][j] + t[j];
+      mtv(ch.R, nb[i], nb[i + 1]);
+      mtv(ch.R, fcb, fb[i + 1]);
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) Rb[i + 1][3 * r + c] += nb[i][r] * n[i + 1][c] + fcb[r] * f[i + 1][c];
+    }
+  }
+  // adjoint of the outward pass, children first
+  T wb[3] = {0, 0, 0}, wdb[3] = {0, 0, 0}, vdb[3] = {0, 0, 0};  // cotangents of w_i, wd_i, vd_i
+  for (int i = kN - 1; i >= 0; --i) {
+    const Link<T>& k = L[i];
+    T t[3], s[3];
+    gqd[i] = 0;
+    // n_i = I wd + w x (I w) + c x F (+ children: done);  f_i = F (+ children)
+    T Nb[3] = {nb[i][0], nb[i][1], nb[i][2]}, Fb[3];
+    cross(nb[i], k.c, t);  // (c x)^T nb
+    for (int j = 0; j < 3; ++j) Fb[j] = fb[i][j] + t[j];
+    T Iw[3], vb[3], ITNb[3];
+    mv(k.I, w[i], Iw);
+    mtv(k.I, Nb, ITNb);
+    for (int j = 0; j < 3; ++j) wdb[j] += ITNb[j];
+    cross(Iw, Nb, t);  // d(w x Iw): w_b += Iw x Nb, (Iw)_b = Nb x w
+    for (int j = 0; j < 3; ++j) wb[j] += t[j];
+    cross(Nb, w[i], vb);
+    mtv(k.I, vb, t);
+    for (int j = 0; j < 3; ++j) wb[j] += t[j];
+    // F = m (wd x c + w x (w x c) + vd)
+    T vcb[3] = {k.m * Fb[0], k.m * Fb[1], k.m * Fb[2]};
+    cross(k.c, vcb, t);  // wd x c: wd_b += c x vcb
+    for (int j = 0; j < 3; ++j) wdb[j] += t[j];
+    cross(w[i], k.c, s);  // s = w x c
+    cross(s, vcb, t);     // w x s: w_b += s x vcb
+    for (int j = 0; j < 3; ++j) wb[j] += t[j];
+    T sb[3];
+    cross(vcb, w[i], sb);  // s_b = vcb x w
+    cross(k.c, sb, t);     // s = w x c: w_b += c x s_b
+    for (int j = 0; j < 3; ++j) wb[j] += t[j], vdb[j] += vcb[j];
+    // wd_i = R^T wd_{i-1} + w_in x (0, 0, qd_i) + (0, 0, qdd_i)
+    T winb[3] = {0, 0, 0};
+    const T zq[3] = {0, 0, qd[i]};
+    cross(zq, wdb, t);  // w_in_b += zq x wdb
+    for (int j = 0; j < 3; ++j) winb[j] += t[j];
+    cross(wdb, win[i], t);
+    gqd[i] += t[2];
+    T wdpb[3];
+    mv(k.R, wdb, wdpb);
+    // w_i = w_in + (0, 0, qd_i)
+    for (int j = 0; j < 3; ++j) winb[j] += wb[j];
+    gqd[i] += wb[2];
+    // w_in = R^T w_{i-1}
+    T wpb[3];
+    mv(k.R, winb, wpb);
+    // vd_i = R^T u, u = wd_{i-1} x p + w_{i-1} x (w_{i-1} x p) + vd_{i-1}
+    T ub[3];
+    mv(k.R, vdb, ub);
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) Rb[i][3 * r + c] += wdp[i][r] * wdb[c] + wp[i][r] * winb[c] + u[i][r] * vdb[c];
+    cross(k.p, ub, t);  // wd_{i-1} x p: wdp_b += p x ub
+    for (int j = 0; j < 3; ++j) wdpb[j] += t[j];
+    T t2[3], t2b[3];
+    cross(wp[i], k.p, t2);
+    cross(t2, ub, t);  // w x t2: w_b += t2 x ub
+    for (int j = 0; j < 3; ++j) wpb[j] += t[j];
+    cross(ub, wp[i], t2b);
+    cross(k.p, t2b, t);  // t2 = w x p: w_b += p x t2b
+    for (int j = 0; j < 3; ++j) wpb[j] += t[j];
+    for (int j = 0; j < 3; ++j) wb[j] = wpb[j], wdb[j] = wdpb[j], vdb[j] = ub[j];
+    // R(theta) = [ct, -st, 0; ca st, ca ct, -sa; sa st, sa ct, ca]
+    const T ct = k.R[0], st = -k.R[1], ca = k.R[8], sa = -k.R[5];
+    const T dR[9] = {-st, -ct, 0, ca * ct, -ca * st, 0, sa * ct, -sa * st, 0};
+    T acc = 0;
+    for (int e = 0; e < 9; ++e) acc += Rb[i][e] * dR[e];
+    gq[i] = acc;
+  }
+}
+
+// Cotangents (q, qd, tau_net) of qdd = f(q, qd, tau_net) for the cotangent ab of qdd, by the
+// implicit-function form: lam = M^-1 ab; tau_net_b = lam; (q, qd)_b = -(d ID / d(q, qd))^T lam
+// at qdd = f, minus F'(qd) lam for qd. L, C, qdd: what acceleration() left at (q, qd, tau_net).
+template <typename T>
+void acceleration_vjp(const Arm<T>& A, const T* qd, T smooth, const Link<T>* L, const T C[kN][kN], const T* qdd,
+                      const T* ab, T* qb, T* qdb, T* tnb) {
+  T lam[kN], gq[kN], gqd[kN];
+  chol_solve(C, ab, lam);
+  rnea_grad(L, qd, qdd, A.g, lam, gq, gqd);
+  for (int i = 0; i < kN; ++i) {
+    T ds = 0;
+    if (smooth > 0) {
+      const T th = std::tanh(qd[i] / smooth);
+      ds = (1 - th * th) / smooth;
+    }
+    qb[i] = -gq[i];
+    qdb[i] = -gqd[i] - (A.fv[i] + A.fc[i] * ds) * lam[i];
+    tnb[i] = lam[i];
   }
 }
 
 template <typename T>
 void step(const T* P, const T* q, const T* qd, const T* tau, const T* ext, T h, int64_t method, T smooth, T* qo, T* qdo) {
+  Arm<T> A;
+  arm_of(P, A);
   T tn[kN];
   for (int i = 0; i < kN; ++i) tn[i] = tau[i] - ext[i];
   if (method == 0) {  // semi-implicit Euler
     T a[kN];
-    acceleration(P, q, qd, tn, smooth, a);
+    acceleration(A, q, qd, tn, smooth, a);
     for (int i = 0; i < kN; ++i) {
       qdo[i] = qd[i] + h * a[i];
       qo[i] = q[i] + h * qdo[i];
@@ -234,7 +423,7 @@ void step(const T* P, const T* q, const T* qd, const T* tau, const T* ext, T h, 
     const T ch = c[s] * h;
     for (int i = 0; i < kN; ++i) qs[i] = q[i] + ch * kq[i], vs[i] = qd[i] + ch * kv[i];
     T a[kN];
-    acceleration(P, qs, vs, tn, smooth, a);
+    acceleration(A, qs, vs, tn, smooth, a);
     for (int i = 0; i < kN; ++i) {
       kq[i] = vs[i], kv[i] = a[i];
       aq[i] += w[s] * kq[i], av[i] += w[s] * kv[i];
@@ -243,57 +432,124 @@ void step(const T* P, const T* q, const T* qd, const T* tau, const T* ext, T h, 
   for (int i = 0; i < kN; ++i) qo[i] = q[i] + h * aq[i], qdo[i] = qd[i] + h * av[i];
 }
 
+// Cotangents (q, qd, tau_net) of step() for the cotangents (qob, qdob) of (q', qd').
+template <typename T>
+void step_vjp(const T* P, const T* q, const T* qd, const T* tau, const T* ext, T h, int64_t method, T smooth,
+              const T* qob, const T* qdob, T* qb, T* qdb, T* tnb) {
+  Arm<T> A;
+  arm_of(P, A);
+  T tn[kN];
+  for (int i = 0; i < kN; ++i) tn[i] = tau[i] - ext[i];
+  if (method == 0) {  // qd' = qd + h a(q, qd); q' = q + h qd'
+    Link<T> L[kN];
+    T C[kN][kN], a[kN], vb[kN], ab[kN], qa[kN], va[kN];
+    acceleration(A, q, qd, tn, smooth, a, L, C);
+    for (int i = 0; i < kN; ++i) vb[i] = qdob[i] + h * qob[i], ab[i] = h * vb[i];
+    acceleration_vjp(A, qd, smooth, L, C, a, ab, qa, va, tnb);
+    for (int i = 0; i < kN; ++i) qb[i] = qob[i] + qa[i], qdb[i] = vb[i] + va[i];
+    return;
+  }
+  const T c[4] = {T(0), T(0.5), T(0.5), T(1)};
+  const T w[4] = {T(1) / T(6), T(2) / T(6), T(2) / T(6), T(1) / T(6)};
+  // the stages recomputed, with what each stage's reverse pass needs
+  T qs[4][kN], vs[4][kN], as[4][kN], C[4][kN][kN];
+  Link<T> L[4][kN];
+  for (int s = 0; s < 4; ++s) {
+    const T ch = c[s] * h;
+    for (int i = 0; i < kN; ++i)
+      qs[s][i] = q[i] + (s ? ch * vs[s - 1][i] : T(0)), vs[s][i] = qd[i] + (s ? ch * as[s - 1][i] : T(0));
+    acceleration(A, qs[s], vs[s], tn, smooth, as[s], L[s], C[s]);
+  }
+  T kqb[kN], kvb[kN];
+  for (int i = 0; i < kN; ++i) qb[i] = qob[i], qdb[i] = qdob[i], tnb[i] = 0;
+  for (int s = 3; s >= 0; --s) {
+    // k_s = (vs_s, f(qs_s, vs_s)) enters the output with h w_s and stage s+1's state with c_{s+1} h
+    for (int i = 0; i < kN; ++i) {
+      kqb[i] = (s == 3 ? T(0) : kqb[i]) + h * w[s] * qob[i];
+      kvb[i] = (s == 3 ? T(0) : kvb[i]) + h * w[s] * qdob[i];
+    }
+    T qsb[kN], vsb[kN], tb[kN];
+    acceleration_vjp(A, vs[s], smooth, L[s], C[s], as[s], kvb, qsb, vsb, tb);
+    const T ch = c[s] * h;
+    for (int i = 0; i < kN; ++i) {
+      vsb[i] += kqb[i];
+      tnb[i] += tb[i];
+      qb[i] += qsb[i], qdb[i] += vsb[i];
+      kqb[i] = ch * qsb[i], kvb[i] = ch * vsb[i];  // into stage s-1's k
+    }
+  }
+}
+
 // The leading dimensions of the results are the batch; an operand has each of them or 1 there
 // (broadcast: vmap's "expand_dims" passes unbatched operands so). Rows are contiguous.
-struct Batch {
-  int rank = 0;
-  int64_t dims[8];
-  int64_t stride[5][8];  // per operand, per leading dimension, in rows (0 where broadcast)
-};
+// Calls fn(b, rows) for every arm b, rows[o] the row of operand o.
+template <int NOPS, typename Fn>
+ffi::Error for_each_arm(ffi::Span<const int64_t> out_dims, const ffi::Span<const int64_t>* dims, const int64_t* width,
+                        Fn fn) {
+  const int rank = static_cast<int>(out_dims.size()) - 1;
+  if (rank < 0 || rank > 8 || out_dims[rank] != kN)
+    return ffi::Error::InvalidArgument("marse plant step: the results must have shape (..., 7)");
+  int64_t n = 1, bdims[8];
+  for (int d = 0; d < rank; ++d) bdims[d] = out_dims[d], n *= out_dims[d];
+  int64_t stride[NOPS][8];
+  for (int o = 0; o < NOPS; ++o) {
+    if (static_cast<int>(dims[o].size()) != rank + 1 || dims[o][rank] != width[o])
+      return ffi::Error::InvalidArgument("marse plant step: an operand's rank or last dimension is wrong");
+    int64_t st = 1;
+    for (int d = rank - 1; d >= 0; --d) {
+      if (dims[o][d] != 1 && dims[o][d] != bdims[d])
+        return ffi::Error::InvalidArgument("marse plant step: operands' batch dimensions differ");
+      stride[o][d] = dims[o][d] == 1 ? 0 : st;
+      st *= dims[o][d];
+    }
+  }
+  int64_t idx[8] = {0}, row[NOPS] = {0};
+  for (int64_t b = 0; b < n; ++b) {
+    fn(b, row);
+    for (int d = rank - 1; d >= 0; --d) {  // next multi-index; the rows follow
+      ++idx[d];
+      for (int o = 0; o < NOPS; ++o) row[o] += stride[o][d];
+      if (idx[d] < bdims[d]) break;
+      for (int o = 0; o < NOPS; ++o) row[o] -= stride[o][d] * bdims[d];
+      idx[d] = 0;
+    }
+  }
+  return ffi::Error::Success();
+}
 
 template <ffi::DataType DT>
 ffi::Error StepHandler(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> qd, ffi::Buffer<DT> tau,
                        ffi::Buffer<DT> ext, ffi::ResultBuffer<DT> qo, ffi::ResultBuffer<DT> qdo, double h,
                        int64_t method, double smooth) {
   using T = ffi::NativeType<DT>;
-  const ffi::Buffer<DT>* ops[5] = {&P, &q, &qd, &tau, &ext};
+  const ffi::Span<const int64_t> dims[5] = {P.dimensions(), q.dimensions(), qd.dimensions(), tau.dimensions(),
+                                            ext.dimensions()};
   const int64_t width[5] = {kParams, kN, kN, kN, kN};
-  Batch bt;
-  auto qdims = qo->dimensions();
-  bt.rank = static_cast<int>(qdims.size()) - 1;
-  if (bt.rank < 0 || bt.rank > 8 || qdims[bt.rank] != kN)
-    return ffi::Error::InvalidArgument("marse plant step: the results must have shape (..., 7)");
-  int64_t n = 1;
-  for (int d = 0; d < bt.rank; ++d) bt.dims[d] = qdims[d], n *= qdims[d];
-  for (int o = 0; o < 5; ++o) {
-    auto dims = ops[o]->dimensions();
-    if (static_cast<int>(dims.size()) != bt.rank + 1 || dims[bt.rank] != width[o])
-      return ffi::Error::InvalidArgument("marse plant step: an operand's rank or last dimension is wrong");
-    int64_t s = 1;
-    for (int d = bt.rank - 1; d >= 0; --d) {
-      if (dims[d] != 1 && dims[d] != bt.dims[d])
-        return ffi::Error::InvalidArgument("marse plant step: operands' batch dimensions differ");
-      bt.stride[o][d] = dims[d] == 1 ? 0 : s;
-      s *= dims[d];
-    }
-  }
-  const T* base[5];
-  for (int o = 0; o < 5; ++o) base[o] = ops[o]->typed_data();
+  const T* base[5] = {P.typed_data(), q.typed_data(), qd.typed_data(), tau.typed_data(), ext.typed_data()};
   T *oq = qo->typed_data(), *ov = qdo->typed_data();
-  int64_t idx[8] = {0};
-  int64_t row[5] = {0, 0, 0, 0, 0};
-  for (int64_t b = 0; b < n; ++b) {
-    step<T>(base[0] + kParams * row[0], base[1] + kN * row[1], base[2] + kN * row[2], base[3] + kN * row[3],
-            base[4] + kN * row[4], T(h), method, T(smooth), oq + kN * b, ov + kN * b);
-    for (int d = bt.rank - 1; d >= 0; --d) {  // next multi-index, row offsets updated in step
-      ++idx[d];
-      for (int o = 0; o < 5; ++o) row[o] += bt.stride[o][d];
-      if (idx[d] < bt.dims[d]) break;
-      for (int o = 0; o < 5; ++o) row[o] -= bt.stride[o][d] * bt.dims[d];
-      idx[d] = 0;
-    }
-  }
-  return ffi::Error::Success();
+  return for_each_arm<5>(qo->dimensions(), dims, width, [&](int64_t b, const int64_t* r) {
+    step<T>(base[0] + width[0] * r[0], base[1] + kN * r[1], base[2] + kN * r[2], base[3] + kN * r[3],
+            base[4] + kN * r[4], T(h), method, T(smooth), oq + kN * b, ov + kN * b);
+  });
+}
+
+template <ffi::DataType DT>
+ffi::Error StepVjpHandler(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> qd, ffi::Buffer<DT> tau,
+                          ffi::Buffer<DT> ext, ffi::Buffer<DT> gq, ffi::Buffer<DT> gqd, ffi::ResultBuffer<DT> qb,
+                          ffi::ResultBuffer<DT> qdb, ffi::ResultBuffer<DT> tnb, double h, int64_t method,
+                          double smooth) {
+  using T = ffi::NativeType<DT>;
+  const ffi::Span<const int64_t> dims[7] = {P.dimensions(),   q.dimensions(),  qd.dimensions(), tau.dimensions(),
+                                            ext.dimensions(), gq.dimensions(), gqd.dimensions()};
+  const int64_t width[7] = {kParams, kN, kN, kN, kN, kN, kN};
+  const T* base[7] = {P.typed_data(),   q.typed_data(),  qd.typed_data(), tau.typed_data(),
+                      ext.typed_data(), gq.typed_data(), gqd.typed_data()};
+  T *oq = qb->typed_data(), *ov = qdb->typed_data(), *ot = tnb->typed_data();
+  return for_each_arm<7>(qb->dimensions(), dims, width, [&](int64_t b, const int64_t* r) {
+    step_vjp<T>(base[0] + width[0] * r[0], base[1] + kN * r[1], base[2] + kN * r[2], base[3] + kN * r[3],
+                base[4] + kN * r[4], T(h), method, T(smooth), base[5] + kN * r[5], base[6] + kN * r[6], oq + kN * b,
+                ov + kN * b, ot + kN * b);
+  });
 }
 
 }  // namespace
@@ -311,5 +567,23 @@ ffi::Error StepHandler(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> qd,
       .Attr<int64_t>("method")                                                                       \
       .Attr<double>("smooth")
 
+#define MARSE_VJP_BINDING(DT)                                                                        \
+  ffi::Ffi::Bind()                                                                                   \
+      .Arg<ffi::Buffer<DT>>()                                                                        \
+      .Arg<ffi::Buffer<DT>>()                                                                        \
+      .Arg<ffi::Buffer<DT>>()                                                                        \
+      .Arg<ffi::Buffer<DT>>()                                                                        \
+      .Arg<ffi::Buffer<DT>>()                                                                        \
+      .Arg<ffi::Buffer<DT>>()                                                                        \
+      .Arg<ffi::Buffer<DT>>()                                                                        \
+      .Ret<ffi::Buffer<DT>>()                                                                        \
+      .Ret<ffi::Buffer<DT>>()                                                                        \
+      .Ret<ffi::Buffer<DT>>()                                                                        \
+      .Attr<double>("h")                                                                             \
+      .Attr<int64_t>("method")                                                                       \
+      .Attr<double>("smooth")
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepF64, StepHandler<ffi::F64>, MARSE_STEP_BINDING(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepF32, StepHandler<ffi::F32>, MARSE_STEP_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepVjpF64, StepVjpHandler<ffi::F64>, MARSE_VJP_BINDING(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepVjpF32, StepVjpHandler<ffi::F32>, MARSE_VJP_BINDING(ffi::F32));
