@@ -43,6 +43,8 @@ FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
 N_PACKED = N_JOINTS * 19 + 3  # kParams of plant_step.cc
 _TARGETS = {jnp.dtype(jnp.float64): "marse_plant_step_f64", jnp.dtype(jnp.float32): "marse_plant_step_f32"}
 _VJP_TARGETS = {jnp.dtype(jnp.float64): "marse_plant_step_vjp_f64", jnp.dtype(jnp.float32): "marse_plant_step_vjp_f32"}
+_ID_TARGETS = {jnp.dtype(jnp.float64): "marse_id_f64", jnp.dtype(jnp.float32): "marse_id_f32"}
+_ID_VJP_TARGETS = {jnp.dtype(jnp.float64): "marse_id_vjp_f64", jnp.dtype(jnp.float32): "marse_id_vjp_f32"}
 
 
 def _cpu_id() -> str:
@@ -97,7 +99,9 @@ def _register() -> None:
     lib = ctypes.cdll.LoadLibrary(str(library_path()))
     f64, f32 = jnp.dtype(jnp.float64), jnp.dtype(jnp.float32)
     for sym, name in (("MarsePlantStepF64", _TARGETS[f64]), ("MarsePlantStepF32", _TARGETS[f32]),
-                      ("MarsePlantStepVjpF64", _VJP_TARGETS[f64]), ("MarsePlantStepVjpF32", _VJP_TARGETS[f32])):
+                      ("MarsePlantStepVjpF64", _VJP_TARGETS[f64]), ("MarsePlantStepVjpF32", _VJP_TARGETS[f32]),
+                      ("MarseIdF64", _ID_TARGETS[f64]), ("MarseIdF32", _ID_TARGETS[f32]),
+                      ("MarseIdVjpF64", _ID_VJP_TARGETS[f64]), ("MarseIdVjpF32", _ID_VJP_TARGETS[f32])):
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
         # Each arm is independent: under a sharded batch XLA may split the call along the batch
         # dimensions (without this it all-gathers the batch and runs all of it on every device).
@@ -189,3 +193,52 @@ def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_
     if not ok:
         raise RuntimeError(why)
     return _step(params, q, qd, tau, ext, float(h), method, float(friction_smooth))
+
+
+@jax.custom_vjp
+def _inverse_dynamics(params, q, qd, qdd):
+    return _id_call(params, q, qd, qdd)
+
+
+def _id_call(params, q, qd, qdd):
+    _register()
+    dt = q.dtype
+    out = jax.ShapeDtypeStruct((N_JOINTS,), dt)
+    return jax.ffi.ffi_call(_ID_TARGETS[dt], out, vmap_method="expand_dims")(pack_params(params, dt), q, qd, qdd)
+
+
+def _id_fwd(params, q, qd, qdd):
+    return _id_call(params, q, qd, qdd), (params, q, qd, qdd)
+
+
+def _id_bwd(res, g):
+    # (q, qd, qdd): the Newton-Euler adjoint in C++; the parameters: the XLA VJP (dropped when unused)
+    params, q, qd, qdd = res
+    dt = q.dtype
+    out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 3
+    qb, qdb, qddb = jax.ffi.ffi_call(_ID_VJP_TARGETS[dt], out, vmap_method="expand_dims")(
+        pack_params(params, dt), q, qd, qdd, jnp.asarray(g, dt))
+    from .dynamics import inverse_dynamics as xla_id
+
+    _, vjp = jax.vjp(lambda p: xla_id(p, q, qd, qdd), params)
+    return vjp(g)[0], qb, qdb, qddb
+
+
+_inverse_dynamics.defvjp(_id_fwd, _id_bwd)
+
+
+def inverse_dynamics(params: ArmParams, q, qd, qdd):
+    """:func:`marse_jax.inverse_dynamics` (tau = M qdd + C qd + G, eq 2 without friction), compiled:
+    one arm, (7,) operands of one float dtype; ``vmap`` for a batch. Reverse mode in C++ for q, qd,
+    qdd (the Newton-Euler recursion's adjoint); the XLA VJP for the parameters."""
+    q = jnp.asarray(q)
+    if q.dtype not in _TARGETS:
+        raise TypeError(f"ffi_plant.inverse_dynamics: q has dtype {q.dtype}; the kernel takes float32 or float64")
+    qd, qdd = jnp.asarray(qd, q.dtype), jnp.asarray(qdd, q.dtype)
+    for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
+        if x.shape != (N_JOINTS,):
+            raise ValueError(f"ffi_plant.inverse_dynamics: {name} has shape {x.shape}; expected ({N_JOINTS},) (vmap for a batch)")
+    ok, why = available()
+    if not ok:
+        raise RuntimeError(why)
+    return _inverse_dynamics(params, q, qd, qdd)

@@ -146,9 +146,10 @@ def rollout(
     the model of ``to_mjcf(plant_params)`` at the substep and integrator of ``cfg``; friction,
     saturation, backlash and disturbance still come from ``plant_params``.
 
-    ``backend="ffi"`` (CPU, sampled mode): the plant substeps run in the compiled C++ step of
-    :mod:`marse_jax.ffi_plant` -- the same model as the native one (equal to rounding), ~4x faster
-    per RK4 step on one core; reverse mode through it is the native step's VJP.
+    ``backend="ffi"`` (CPU, sampled mode): the plant substeps and the controller's model term
+    (inverse dynamics of ``nominal``) run in the compiled C++ of :mod:`marse_jax.ffi_plant` -- the
+    same model as the native one (equal to rounding), ~4x faster per RK4 step on one core, with
+    compiled reverse mode too.
 
     ``disturbance_scale`` (traced, default 1) multiplies ``cfg.disturbance_sigma``: a per-rollout
     disturbance level for Monte-Carlo draws."""
@@ -330,7 +331,11 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
     ctx = _context(nominal, y, v, r, rd, rdd)
     law, s = controller.law(st, gains, ctx, options, T)
     # The model part M a + b in one Newton-Euler pass of the nominal model at the measured state.
-    u = plant.saturate(law.at(ctx.e, ctx.ed, lambda a: dynamics.inverse_dynamics(nominal, y, v, a)), plant_params.torque_limit)
+    if backend == "ffi":
+        from .ffi_plant import inverse_dynamics as model_id
+    else:
+        model_id = dynamics.inverse_dynamics
+    u = plant.saturate(law.at(ctx.e, ctx.ed, lambda a: model_id(nominal, y, v, a)), plant_params.torque_limit)
     st1 = controller.update(st, gains, ctx.e, T, options)
     E = _disturbance(noise, k, cfg, dt, dscale)
     hp = T / cfg.substeps

@@ -149,3 +149,31 @@ def test_missing_compiler_is_reported(monkeypatch, tmp_path):
     with pytest.raises(RuntimeError, match="no-such-compiler-xyz.*backend='native'"):
         ffi_plant.library_path()
     assert list(tmp_path.iterdir()) == []  # nothing half-built left behind
+
+
+def test_inverse_dynamics_matches_mujoco_and_its_gradient_finite_differences():
+    """tau = M qdd + bias against MuJoCo's mj_fullM and qfrc_bias at 50 random states; its compiled
+    reverse mode (q, qd, qdd) against central differences."""
+    p = mj.add_human_arm(mj.etsmarse_params(), 75.0)
+    m = mujoco.MjModel.from_xml_string(mj.to_mjcf(p))
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(7)
+    qs, vs, acc = rng.uniform(-np.pi, np.pi, (50, 7)), rng.uniform(-3, 3, (50, 7)), rng.normal(0, 5, (50, 7))
+    tau = np.asarray(jax.jit(jax.vmap(lambda *x: ffi_plant.inverse_dynamics(p, *x)))(qs, vs, acc))
+    for k in range(50):
+        d.qpos[:], d.qvel[:] = qs[k], vs[k]
+        mujoco.mj_forward(m, d)
+        M = np.zeros((7, 7))
+        mujoco.mj_fullM(m, d, M)
+        np.testing.assert_allclose(tau[k], M @ acc[k] + d.qfrc_bias, rtol=0, atol=1e-10)
+    w = jnp.asarray(rng.normal(size=7))
+    loss = jax.jit(lambda a, b, c: jnp.dot(w, ffi_plant.inverse_dynamics(p, a, b, c)))
+    args = tuple(jnp.asarray(x[0]) for x in (qs, vs, acc))
+    grads = jax.grad(loss, argnums=(0, 1, 2))(*args)
+    eps = 1e-6
+    for arg, g in enumerate(grads):
+        for j in range(7):
+            hi, lo = list(args), list(args)
+            hi[arg], lo[arg] = args[arg].at[j].add(eps), args[arg].at[j].add(-eps)
+            fd = (loss(*hi) - loss(*lo)) / (2 * eps)
+            assert abs(float(g[j]) - float(fd)) <= 1e-6 * (1 + abs(float(fd))), f"argument {arg}, component {j}"

@@ -42,6 +42,7 @@ class Scenario(NamedTuple):
     weights: tuple  # (ise, effort, chattering, workspace)
     risk_fraction: float
     q0: object = None  # initial joint angles; None: at rest on the reference's first pose
+    backend: str = "native"  # rollout backend: "native" (XLA) or "ffi" (the model compiled from C++, CPU)
 
 
 def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
@@ -54,7 +55,7 @@ def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
     loop = mj.LoopConfig(mode=mode, h=h, substeps=s["substeps"], disturbance_sigma=s["disturbance_sigma"],
                          checkpoint_every=t["checkpoint_every"])
     ref = RF.hand_to_mouth() if s["reference"] == "hand_to_mouth" else RF.sine()
-    return Scenario(
+    return Scenario(backend=resolve_backend(s.get("backend", "auto"), mode),
         controller=mj.get_controller(s["controller"]), reference=ref, duration=s["duration"], loop=loop,
         options=ControlOptions(memory_s=s["memory_s"]), robot=robot,
         nominal=mj.add_human_arm(robot, s["nominal_body_mass"]),
@@ -62,6 +63,19 @@ def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
         weights=(l["ise_weight"], l["effort_weight"], l["chattering_weight"], l["workspace_weight"]),
         risk_fraction=l["risk_fraction"],
     )
+
+
+def resolve_backend(backend: str, mode: str) -> str:
+    """The rollout backend of a scenario. "auto": the compiled model (ffi) where it runs -- the sampled mode on a CPU with a C++
+    compiler -- else the XLA one. The two agree to rounding (tests/test_ffi_plant.py); on one CPU
+    core the compiled one makes value_and_grad of the default loss ~10x faster."""
+    if mode != "sampled":  # (a sampled-mode config evaluated in the continuous mode, as the report does)
+        return "native"
+    if backend != "auto":
+        return backend
+    from marse_jax.ffi_plant import available
+
+    return "ffi" if available()[0] else "native"
 
 
 # ---- parametrisation ------------------------------------------------------------------------------
@@ -108,7 +122,7 @@ def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=Fa
     """(cost, diverged, trajectory) of one rollout. ``phi``: boundary-layer width (tanh sign)."""
     opts = sc.options._replace(sign="exact") if exact_sign else sc.options._replace(sign="tanh", phi=phi)
     q0 = sc.reference(jnp.asarray(0.0, plant.mass.dtype))[0] if sc.q0 is None else sc.q0
-    tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts, q0=q0)
+    tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts, q0=q0, backend=sc.backend)
     w_ise, w_u, w_tv, w_ws = sc.weights
     ise = jnp.mean(jnp.sum(tr.e**2, axis=1))
     effort = jnp.mean(jnp.sum(tr.u**2, axis=1))

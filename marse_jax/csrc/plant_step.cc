@@ -93,9 +93,10 @@ void links_of(const Arm<T>& A, const T* q, Link<T>* L) {
   }
 }
 
-// C(q, qd) qd + G(q): Newton-Euler with qdd = 0 and base acceleration -g.
+// M(q) qdd + C(q, qd) qd + G(q): Newton-Euler with base acceleration -g; qdd = nullptr: zero
+// (the bias forces).
 template <typename T>
-void bias(const Link<T>* L, const T* qd, const T* g, T* tau) {
+void bias(const Link<T>* L, const T* qd, const T* g, T* tau, const T* qdd = nullptr) {
   T w[3] = {0, 0, 0}, wd[3] = {0, 0, 0}, vd[3] = {-g[0], -g[1], -g[2]};
   T F[kN][3], N[kN][3];
   for (int i = 0; i < kN; ++i) {
@@ -114,7 +115,7 @@ void bias(const Link<T>* L, const T* qd, const T* g, T* tau) {
     // w_in x (0, 0, qd_i) = (w_in[1] qd_i, -w_in[0] qd_i, 0)
     wd[0] = wd_in[0] + w_in[1] * qd[i];
     wd[1] = wd_in[1] - w_in[0] * qd[i];
-    wd[2] = wd_in[2];
+    wd[2] = wd_in[2] + (qdd ? qdd[i] : T(0));
     cross(wd, k.c, a);
     cross(w, k.c, t);
     cross(w, t, b);
@@ -248,7 +249,7 @@ void acceleration(const Arm<T>& A, const T* q, const T* qd, const T* tau_net, T 
 // Gradient of lam . ID(q, qd, qdd) with respect to q and qd (qdd held), ID = M qdd + C qd + G by the
 // Newton-Euler recursion of bias() with qdd: the forward recursion, then its adjoint swept back.
 template <typename T>
-void rnea_grad(const Link<T>* L, const T* qd, const T* qdd, const T* g, const T* lam, T* gq, T* gqd) {
+void rnea_grad(const Link<T>* L, const T* qd, const T* qdd, const T* g, const T* lam, T* gq, T* gqd, T* gqdd = nullptr) {
   // forward, keeping what the adjoint needs
   T wp[kN][3], wdp[kN][3], win[kN][3], u[kN][3], w[kN][3], wd[kN][3], F[kN][3], f[kN][3], n[kN][3];
   {
@@ -342,6 +343,7 @@ void rnea_grad(const Link<T>* L, const T* qd, const T* qdd, const T* g, const T*
     cross(k.c, sb, t);     // s = w x c: w_b += c x s_b
     for (int j = 0; j < 3; ++j) wb[j] += t[j], vdb[j] += vcb[j];
     // wd_i = R^T wd_{i-1} + w_in x (0, 0, qd_i) + (0, 0, qdd_i)
+    if (gqdd) gqdd[i] = wdb[2];
     T winb[3] = {0, 0, 0};
     const T zq[3] = {0, 0, qd[i]};
     cross(zq, wdb, t);  // w_in_b += zq x wdb
@@ -480,6 +482,26 @@ void step_vjp(const T* P, const T* q, const T* qd, const T* tau, const T* ext, T
   }
 }
 
+// Inverse dynamics tau = M(q) qdd + C(q, qd) qd + G(q) (no friction; dynamics.inverse_dynamics)
+// and its VJP: the cotangents of (q, qd, qdd) for the cotangent lam of tau.
+template <typename T>
+void inverse_dynamics(const T* P, const T* q, const T* qd, const T* qdd, T* tau) {
+  Arm<T> A;
+  arm_of(P, A);
+  Link<T> L[kN];
+  links_of(A, q, L);
+  bias(L, qd, A.g, tau, qdd);
+}
+
+template <typename T>
+void inverse_dynamics_vjp(const T* P, const T* q, const T* qd, const T* qdd, const T* lam, T* qb, T* qdb, T* qddb) {
+  Arm<T> A;
+  arm_of(P, A);
+  Link<T> L[kN];
+  links_of(A, q, L);
+  rnea_grad(L, qd, qdd, A.g, lam, qb, qdb, qddb);
+}
+
 // The leading dimensions of the results are the batch; an operand has each of them or 1 there
 // (broadcast: vmap's "expand_dims" passes unbatched operands so). Rows are contiguous.
 // Calls fn(b, rows) for every arm b, rows[o] the row of operand o.
@@ -552,6 +574,36 @@ ffi::Error StepVjpHandler(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> 
   });
 }
 
+template <ffi::DataType DT>
+ffi::Error IdHandler(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> qd, ffi::Buffer<DT> qdd,
+                     ffi::ResultBuffer<DT> tau) {
+  using T = ffi::NativeType<DT>;
+  const ffi::Span<const int64_t> dims[4] = {P.dimensions(), q.dimensions(), qd.dimensions(), qdd.dimensions()};
+  const int64_t width[4] = {kParams, kN, kN, kN};
+  const T* base[4] = {P.typed_data(), q.typed_data(), qd.typed_data(), qdd.typed_data()};
+  T* ot = tau->typed_data();
+  return for_each_arm<4>(tau->dimensions(), dims, width, [&](int64_t b, const int64_t* r) {
+    inverse_dynamics<T>(base[0] + width[0] * r[0], base[1] + kN * r[1], base[2] + kN * r[2], base[3] + kN * r[3],
+                        ot + kN * b);
+  });
+}
+
+template <ffi::DataType DT>
+ffi::Error IdVjpHandler(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> qd, ffi::Buffer<DT> qdd,
+                        ffi::Buffer<DT> lam, ffi::ResultBuffer<DT> qb, ffi::ResultBuffer<DT> qdb,
+                        ffi::ResultBuffer<DT> qddb) {
+  using T = ffi::NativeType<DT>;
+  const ffi::Span<const int64_t> dims[5] = {P.dimensions(), q.dimensions(), qd.dimensions(), qdd.dimensions(),
+                                            lam.dimensions()};
+  const int64_t width[5] = {kParams, kN, kN, kN, kN};
+  const T* base[5] = {P.typed_data(), q.typed_data(), qd.typed_data(), qdd.typed_data(), lam.typed_data()};
+  T *o1 = qb->typed_data(), *o2 = qdb->typed_data(), *o3 = qddb->typed_data();
+  return for_each_arm<5>(qb->dimensions(), dims, width, [&](int64_t b, const int64_t* r) {
+    inverse_dynamics_vjp<T>(base[0] + width[0] * r[0], base[1] + kN * r[1], base[2] + kN * r[2], base[3] + kN * r[3],
+                            base[4] + kN * r[4], o1 + kN * b, o2 + kN * b, o3 + kN * b);
+  });
+}
+
 }  // namespace
 
 #define MARSE_STEP_BINDING(DT)                                                                       \
@@ -587,3 +639,39 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepF64, StepHandler<ffi::F64>, MARSE_ST
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepF32, StepHandler<ffi::F32>, MARSE_STEP_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepVjpF64, StepVjpHandler<ffi::F64>, MARSE_VJP_BINDING(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepVjpF32, StepVjpHandler<ffi::F32>, MARSE_VJP_BINDING(ffi::F32));
+
+#define MARSE_BUF(DT) ffi::Buffer<DT>
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdF64, IdHandler<ffi::F64>,
+                              ffi::Ffi::Bind()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Ret<MARSE_BUF(ffi::F64)>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdF32, IdHandler<ffi::F32>,
+                              ffi::Ffi::Bind()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Ret<MARSE_BUF(ffi::F32)>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdVjpF64, IdVjpHandler<ffi::F64>,
+                              ffi::Ffi::Bind()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Arg<MARSE_BUF(ffi::F64)>()
+                                  .Ret<MARSE_BUF(ffi::F64)>()
+                                  .Ret<MARSE_BUF(ffi::F64)>()
+                                  .Ret<MARSE_BUF(ffi::F64)>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdVjpF32, IdVjpHandler<ffi::F32>,
+                              ffi::Ffi::Bind()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Arg<MARSE_BUF(ffi::F32)>()
+                                  .Ret<MARSE_BUF(ffi::F32)>()
+                                  .Ret<MARSE_BUF(ffi::F32)>()
+                                  .Ret<MARSE_BUF(ffi::F32)>());
