@@ -1,12 +1,14 @@
 """value_and_grad of the tuning loss against its forward pass, and peak memory (issue 5).
 
-    python benchmarks/grad.py [--seeds 1] [--horizons 1 5 10] [--checkpoint 0 100] [--json FILE]
+    python benchmarks/grad.py [--seeds 1] [--horizons 1 5 10] [--checkpoint 0 100] [--backends native ffi] [--json FILE]
 
 For each horizon (s, at the default scenario's 1 kHz sampled loop, 2 RK4 substeps) and each
 rematerialisation block (0 = none): compile time and run time of the forward batch loss and of
 its value_and_grad, in the same process, their ratio, and peak memory: XLA's buffer assignment
 for the compiled program (temp + arguments + outputs; what the program needs on any device) and,
-on a GPU, the allocator's peak_bytes_in_use.
+on a GPU, the allocator's peak_bytes_in_use. Each row for each rollout backend: "native" (the
+model compiled by XLA) and "ffi" (the model compiled from C++ with its adjoint, CPU only; left out
+where it does not run).
 """
 from __future__ import annotations
 
@@ -51,6 +53,7 @@ def main(argv=None):
     ap.add_argument("--horizons", type=float, nargs="+", default=[1.0, 5.0, 10.0])
     ap.add_argument("--checkpoint", type=int, nargs="+", default=[0, 100])
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--backends", nargs="+", default=["native", "ffi"], choices=["native", "ffi"])
     ap.add_argument("--json")
     args = ap.parse_args(argv)
 
@@ -62,39 +65,41 @@ def main(argv=None):
     from tuning import config as C
     from tuning import loss as L
 
+    from marse_jax.ffi_plant import available
+
     dev = jax.devices()[0]
+    backends = [b for b in args.backends if b != "ffi" or available()[0]]
     _, table = C.load_gain_file(os.path.join(os.path.dirname(__file__), "..", "configs", "tune_init.toml"))
     base = mj.make_gains(**table)
     rows = []
     print(f"device {dev.device_kind} ({dev.platform}), {args.seeds} rollouts per batch, float64")
-    print(f"{'T [s]':>6} {'remat':>6} {'fwd comp':>9} {'vg comp':>8} {'fwd [s]':>8} {'vg [s]':>8} {'ratio':>6} {'fwd MB':>8} {'vg MB':>8} {'peak MB':>8}")
-    for T in args.horizons:
-        for B in args.checkpoint:
-            cfg = C.validate_tuning({"scenario": {"duration": T}, "train": {"seeds": args.seeds, "checkpoint_every": B}})
-            sc = L.make_scenario(cfg)
-            theta = L.to_theta(base, cfg["train"]["tune"], True)
-            plants, keys, _ = L.draw(jax.random.PRNGKey(0), args.seeds, sc)
-            phi = jnp.asarray(0.1)
-            fwd = lambda th, p, k: L.batch_loss(th, base, p, k, phi, sc)[0]
-            vg = jax.value_and_grad(fwd)
-            t = time.perf_counter()
-            cf = jax.jit(fwd).lower(theta, plants, keys).compile()
-            t_cf = time.perf_counter() - t
-            t = time.perf_counter()
-            cg = jax.jit(vg).lower(theta, plants, keys).compile()
-            t_cg = time.perf_counter() - t
-            if dev.platform == "gpu":
-                dev.memory_stats()  # peak since process start; measured after the runs below
-            t_f = _time(cf, theta, plants, keys, reps=args.reps)
-            t_g = _time(cg, theta, plants, keys, reps=args.reps)
-            peak = dev.memory_stats().get("peak_bytes_in_use") if dev.platform == "gpu" else None
-            row = {"horizon_s": T, "checkpoint_every": B, "seeds": args.seeds, "compile_forward_s": t_cf,
-                   "compile_value_and_grad_s": t_cg, "forward_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
-                   "forward_program_bytes": _mem(cf), "value_and_grad_program_bytes": _mem(cg), "gpu_peak_bytes_in_use": peak}
-            rows.append(row)
-            mb = lambda b: f"{b / 2**20:8.1f}" if b else f"{'-':>8}"
-            print(f"{T:6.1f} {B:6d} {t_cf:9.1f} {t_cg:8.1f} {t_f:8.3f} {t_g:8.3f} {t_g / t_f:6.1f} {mb(row['forward_program_bytes'])} "
-                  f"{mb(row['value_and_grad_program_bytes'])} {mb(peak)}", flush=True)
+    print(f"{'backend':>7} {'T [s]':>6} {'remat':>6} {'fwd comp':>9} {'vg comp':>8} {'fwd [s]':>8} {'vg [s]':>8} {'ratio':>6} {'fwd MB':>8} {'vg MB':>8} {'peak MB':>8}")
+    for be, T, B in ((be, T, B) for be in backends for T in args.horizons for B in args.checkpoint):
+        cfg = C.validate_tuning({"scenario": {"duration": T, "backend": be}, "train": {"seeds": args.seeds, "checkpoint_every": B}})
+        sc = L.make_scenario(cfg)
+        theta = L.to_theta(base, cfg["train"]["tune"], True)
+        plants, keys, _ = L.draw(jax.random.PRNGKey(0), args.seeds, sc)
+        phi = jnp.asarray(0.1)
+        fwd = lambda th, p, k: L.batch_loss(th, base, p, k, phi, sc)[0]
+        vg = jax.value_and_grad(fwd)
+        t = time.perf_counter()
+        cf = jax.jit(fwd).lower(theta, plants, keys).compile()
+        t_cf = time.perf_counter() - t
+        t = time.perf_counter()
+        cg = jax.jit(vg).lower(theta, plants, keys).compile()
+        t_cg = time.perf_counter() - t
+        if dev.platform == "gpu":
+            dev.memory_stats()  # peak since process start; measured after the runs below
+        t_f = _time(cf, theta, plants, keys, reps=args.reps)
+        t_g = _time(cg, theta, plants, keys, reps=args.reps)
+        peak = dev.memory_stats().get("peak_bytes_in_use") if dev.platform == "gpu" else None
+        row = {"backend": be, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds, "compile_forward_s": t_cf,
+               "compile_value_and_grad_s": t_cg, "forward_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
+               "forward_program_bytes": _mem(cf), "value_and_grad_program_bytes": _mem(cg), "gpu_peak_bytes_in_use": peak}
+        rows.append(row)
+        mb = lambda b: f"{b / 2**20:8.1f}" if b else f"{'-':>8}"
+        print(f"{be:>7} {T:6.1f} {B:6d} {t_cf:9.1f} {t_cg:8.1f} {t_f:8.3f} {t_g:8.3f} {t_g / t_f:6.1f} {mb(row['forward_program_bytes'])} "
+              f"{mb(row['value_and_grad_program_bytes'])} {mb(peak)}", flush=True)
     out = {"device": f"{dev.device_kind} ({dev.platform})", "host": platform.node(), "jax": jax.__version__,
            "cpu_count": os.cpu_count(), "rows": rows}
     if args.json:
