@@ -205,3 +205,44 @@ def test_cli_interrupted_and_resumed_writes_the_uninterrupted_gains(tmp_path, mo
     monkeypatch.setattr(T.Tuner, "step", real_step)
     T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline", "--resume"])
     assert a.read_text() == b.read_text()
+
+
+_SHARDED_SCRIPT = r"""
+import jax, jax.numpy as jnp, json
+jax.config.update("jax_enable_x64", True)
+import marse_jax as mj
+from marse_jax import sharding
+from tuning import config as C, loss as L
+_, table = C.load_gain_file("configs/tune_init.toml")
+base = mj.make_gains(**table)
+cfg = C.validate_tuning({"scenario": {"duration": 0.1}, "train": {"seeds": 4}})
+sc = L.make_scenario(cfg)
+theta = L.to_theta(base, cfg["train"]["tune"], True)
+plants, keys, _ = L.draw(jax.random.PRNGKey(0), 4, sc)
+phi = jnp.asarray(0.1)
+def vg(mesh):
+    def loss(th):
+        f = lambda c, p, k: L.rollout_cost(c[0], p, k, sc, c[1])[0]
+        return jnp.mean(sharding.vmap_sharded(f, plants, keys, consts=(L.from_theta(th, base), phi), mesh=mesh))
+    v, g = jax.jit(jax.value_and_grad(loss))(theta)
+    return [float(v)] + [float(x) for x in jnp.concatenate([jnp.ravel(t) for t in jax.tree.leaves(g)])]
+print(json.dumps({"devices": jax.device_count(), "backend": sc.backend,
+                  "four": vg(sharding.batch_mesh()), "one": vg(sharding.batch_mesh(jax.devices()[:1]))}))
+"""
+
+
+def test_loss_and_gradient_sharded_over_4_host_devices_equal_one_device():
+    """vmap_sharded (each device its slice of the batch: what batch_loss and the evaluator use) gives
+    the loss and gradient of the plain vmap, here with the compiled (ffi) model on 4 forced devices."""
+    import json
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT], cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 4 and out["backend"] == "ffi"
+    np.testing.assert_allclose(out["four"], out["one"], rtol=1e-9, atol=1e-12)
+    assert np.abs(out["one"][1:]).max() > 0  # a gradient, not zeros

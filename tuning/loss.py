@@ -144,7 +144,9 @@ def aggregate(costs, risk_fraction: float):
 def batch_loss(theta, base: Gains, plants, keys, phi, sc: Scenario):
     """(loss, (costs, n_diverged)) over a batch of plant draws and noise keys."""
     gains = from_theta(theta, base)
-    costs, div, _ = jax.vmap(lambda p, k: rollout_cost(gains, p, k, sc, phi))(plants, keys)
+    from marse_jax.sharding import vmap_sharded  # each device its slice of the batch
+
+    costs, div, _ = vmap_sharded(lambda c, p, k: rollout_cost(c[0], p, k, sc, c[1]), plants, keys, consts=(gains, phi))
     return aggregate(costs, sc.risk_fraction), (costs, jnp.sum(div))
 
 

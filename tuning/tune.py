@@ -89,7 +89,7 @@ class Tuner:
 
             def value_and_grad(theta, key, phi):
                 plants, keys, _ = L.draw(key, t["seeds"], sc)
-                plants, keys = shard_batch((plants, keys))  # over the CPU cores or GPUs
+                # split over the CPU cores or GPUs by batch_loss (sharding.vmap_sharded)
                 return jax.value_and_grad(L.batch_loss, has_aux=True)(theta, base, plants, keys, phi, sc)
 
         self._vg = jax.jit(value_and_grad)
@@ -184,7 +184,7 @@ def make_evaluator(cfg, n_seeds, mode):
     import numpy as np
 
     import marse_jax as mj
-    from marse_jax.sharding import shard_batch
+    from marse_jax.sharding import vmap_sharded
     from tuning import loss as L
 
     sc = L.make_scenario(cfg, mode=mode)
@@ -195,12 +195,10 @@ def make_evaluator(cfg, n_seeds, mode):
     plants, keys = jax.device_put((plants, keys))
 
     def batch(gains):
-        ps, ks = shard_batch((plants, keys))
-
-        def one(p, k):
-            cost, div, tr = L.rollout_cost(gains, p, k, sc, exact_sign=True)
+        def one(g, p, k):
+            cost, div, tr = L.rollout_cost(g, p, k, sc, exact_sign=True)
             return cost, div, mj.compute_metrics(tr), tr.diverged_time, tr.diverged_joint
-        return jax.vmap(one)(ps, ks)
+        return vmap_sharded(one, plants, keys, consts=gains)  # each device its slice of the draws
 
     run = jax.jit(batch)
 
