@@ -14,6 +14,10 @@
 //   qdd       M^-1 (tau - F(qd) - E - bias), eq (3), Cholesky
 //   F(qd)     viscous . qd + coulomb . sign(qd)   (tanh(qd / smooth) for sign when smooth > 0)
 //   step      semi-implicit Euler or classical RK4 on (q, qd), tau and E held (plant.step)
+//   ID        tau = M qdd + C qd + G by the same Newton-Euler recursion (dynamics.inverse_dynamics)
+// and the reverse mode of both for (q, qd, tau, E) / (q, qd, qdd): step_vjp sweeps the stages back,
+// each acceleration's cotangent by the implicit-function form (lam = M^-1 qdd_bar, tau_bar = lam,
+// (q, qd)_bar = -(dID/d(q, qd))^T lam - F'(qd) lam) with rnea_grad, the recursion's adjoint.
 //
 // Parameter layout per arm (kParams = 136 values), packed by marse_jax.kernel.pack_params:
 //   for each link i = 0..6 (19 values): alpha, a, d, theta_offset, mass, com[3], inertia[9]
@@ -606,72 +610,26 @@ ffi::Error IdVjpHandler(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> qd
 
 }  // namespace
 
-#define MARSE_STEP_BINDING(DT)                                                                       \
-  ffi::Ffi::Bind()                                                                                   \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Ret<ffi::Buffer<DT>>()                                                                        \
-      .Ret<ffi::Buffer<DT>>()                                                                        \
-      .Attr<double>("h")                                                                             \
-      .Attr<int64_t>("method")                                                                       \
-      .Attr<double>("smooth")
-
-#define MARSE_VJP_BINDING(DT)                                                                        \
-  ffi::Ffi::Bind()                                                                                   \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Arg<ffi::Buffer<DT>>()                                                                        \
-      .Ret<ffi::Buffer<DT>>()                                                                        \
-      .Ret<ffi::Buffer<DT>>()                                                                        \
-      .Ret<ffi::Buffer<DT>>()                                                                        \
-      .Attr<double>("h")                                                                             \
-      .Attr<int64_t>("method")                                                                       \
-      .Attr<double>("smooth")
+#define MARSE_ARG(DT) .Arg<ffi::Buffer<DT>>()
+#define MARSE_RET(DT) .Ret<ffi::Buffer<DT>>()
+#define MARSE_ATTRS .Attr<double>("h").Attr<int64_t>("method").Attr<double>("smooth")
+// step: (params, q, qd, tau, external) -> (q', qd'); its VJP: (..., q'_bar, qd'_bar) -> (q, qd, tau - external)_bar
+#define MARSE_STEP_BINDING(DT) \
+  ffi::Ffi::Bind() MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_RET(DT) MARSE_RET(DT) MARSE_ATTRS
+#define MARSE_VJP_BINDING(DT)                                                                                        \
+  ffi::Ffi::Bind() MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) \
+      MARSE_RET(DT) MARSE_RET(DT) MARSE_RET(DT) MARSE_ATTRS
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepF64, StepHandler<ffi::F64>, MARSE_STEP_BINDING(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepF32, StepHandler<ffi::F32>, MARSE_STEP_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepVjpF64, StepVjpHandler<ffi::F64>, MARSE_VJP_BINDING(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MarsePlantStepVjpF32, StepVjpHandler<ffi::F32>, MARSE_VJP_BINDING(ffi::F32));
 
-#define MARSE_BUF(DT) ffi::Buffer<DT>
-XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdF64, IdHandler<ffi::F64>,
-                              ffi::Ffi::Bind()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Ret<MARSE_BUF(ffi::F64)>());
-XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdF32, IdHandler<ffi::F32>,
-                              ffi::Ffi::Bind()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Ret<MARSE_BUF(ffi::F32)>());
-XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdVjpF64, IdVjpHandler<ffi::F64>,
-                              ffi::Ffi::Bind()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Arg<MARSE_BUF(ffi::F64)>()
-                                  .Ret<MARSE_BUF(ffi::F64)>()
-                                  .Ret<MARSE_BUF(ffi::F64)>()
-                                  .Ret<MARSE_BUF(ffi::F64)>());
-XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdVjpF32, IdVjpHandler<ffi::F32>,
-                              ffi::Ffi::Bind()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Arg<MARSE_BUF(ffi::F32)>()
-                                  .Ret<MARSE_BUF(ffi::F32)>()
-                                  .Ret<MARSE_BUF(ffi::F32)>()
-                                  .Ret<MARSE_BUF(ffi::F32)>());
+#define MARSE_ID_BINDING(DT) ffi::Ffi::Bind() MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_RET(DT)
+#define MARSE_ID_VJP_BINDING(DT) \
+  ffi::Ffi::Bind() MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_ARG(DT) MARSE_RET(DT) MARSE_RET(DT) MARSE_RET(DT)
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdF64, IdHandler<ffi::F64>, MARSE_ID_BINDING(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdF32, IdHandler<ffi::F32>, MARSE_ID_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdVjpF64, IdVjpHandler<ffi::F64>, MARSE_ID_VJP_BINDING(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MarseIdVjpF32, IdVjpHandler<ffi::F32>, MARSE_ID_VJP_BINDING(ffi::F32));
