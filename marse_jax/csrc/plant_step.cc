@@ -19,7 +19,7 @@
 // each acceleration's cotangent by the implicit-function form (lam = M^-1 qdd_bar, tau_bar = lam,
 // (q, qd)_bar = -(dID/d(q, qd))^T lam - F'(qd) lam) with rnea_grad, the recursion's adjoint.
 //
-// Parameter layout per arm (kParams = 136 values), packed by marse_jax.kernel.pack_params:
+// Parameter layout per arm (kParams = 136 values), packed by marse_jax.ffi_plant.pack_params:
 //   for each link i = 0..6 (19 values): alpha, a, d, theta_offset, mass, com[3], inertia[9]
 //   (row-major, about the COM, in link frame), friction_viscous, friction_coulomb; then gravity[3].
 #include <cmath>
