@@ -6,7 +6,7 @@
 // note: 18 554 fused instructions from ~6 230 traced ops), so the XLA-compiled RK4 step costs
 // ~13 us on one core against MuJoCo C's ~8 us. Here the same arithmetic is straight-line C++.
 //
-// Model (must stay identical to the Python; tests/test_kernel.py compares both, and MuJoCo):
+// Model (must stay identical to the Python; tests/test_ffi_plant.py compares both, and MuJoCo):
 //   links     modified DH, Table 2: R_{i-1,i} = RotX(alpha_{i-1}) RotZ(q_i + theta_offset_i),
 //             p_{i-1,i} = (a_{i-1}, -sin(alpha) d_i, cos(alpha) d_i)
 //   bias      C(q, qd) qd + G(q) by Craig's Newton-Euler (eqs 6.45-6.53), as dynamics._newton_euler
