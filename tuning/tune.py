@@ -71,7 +71,6 @@ class Tuner:
         import optax
 
         import marse_jax as mj
-        from marse_jax.sharding import shard_batch
         from tuning import loss as L
 
         self.cfg, self.jax, self.jnp, self.L = cfg, jax, jnp, L
