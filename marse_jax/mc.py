@@ -95,9 +95,7 @@ def make_chunk_fn(setup: Setup):
 
     from .loop import rollout
     from .metrics import compute_metrics
-    from jax.sharding import PartitionSpec
-
-    from .sharding import batch_mesh, shard_batch
+    from .sharding import map_sharded, shard_batch
 
     def per_draw(d, plant, nominal, mjx_model):
         tr = rollout(plant, nominal, setup.controller, setup.gains, setup.reference, setup.duration, d.key,
@@ -108,21 +106,13 @@ def make_chunk_fn(setup: Setup):
         out.update(diverged=tr.diverged, diverged_time=tr.diverged_time, diverged_joint=tr.diverged_joint)
         return out
 
-    def local(draws):
+    def local(_, draws):
         plant, nominal = _plants(setup.robot, draws, setup.nominal_mass)
         return jax.vmap(lambda d, p, n: per_draw(d, p, n, None))(draws, plant, nominal)
 
     def chunk(draws, mjx_models):
         if mjx_models is None:
-            # Every draw is independent: each device runs its slice of the chunk (shard_map, no
-            # communication). A sharding constraint instead would leave the split to XLA's
-            # partitioner, which replicates what it cannot split -- the ffi backend's custom
-            # call: every device then ran the whole chunk (measured in the compiled HLO).
-            mesh = batch_mesh()
-            if mesh.devices.size == 1 or draws.key.shape[0] % mesh.devices.size:
-                return local(draws)
-            spec = PartitionSpec("batch")
-            return jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(draws)
+            return map_sharded(local, draws)  # each device its slice of the chunk
         draws = shard_batch(draws)
         plant, nominal = _plants(setup.robot, draws, setup.nominal_mass)
         return jax.vmap(per_draw)(draws, plant, nominal, shard_batch(mjx_models))

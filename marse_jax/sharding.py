@@ -77,21 +77,25 @@ def shard_batch(tree, mesh: Mesh | None = None):
     return jax.lax.with_sharding_constraint(tree, NamedSharding(mesh, PartitionSpec("batch")))
 
 
-def vmap_sharded(fn, *args, consts=(), mesh: Mesh | None = None):
-    """``jax.vmap(lambda *a: fn(consts, *a))(*args)`` with each device running its slice of the
-    leading axis of ``args`` (``shard_map``: no communication inside); ``consts`` (a pytree) is
-    replicated. Unlike :func:`shard_batch`, this does not leave the split to XLA's partitioner,
-    which replicates what it cannot split -- the compiled model's custom calls
-    (``backend="ffi"``): every device then ran the whole batch, with collectives in every step.
-    Pass traced values as ``consts``, not by closure (a closed-over array placed on the mesh clashes
-    with shard_map's manual axes). Falls back to the plain vmap on one device or when the batch
-    does not divide evenly."""
+def map_sharded(batch_fn, *args, consts=(), mesh: Mesh | None = None):
+    """``batch_fn(consts, *args)`` for a function of a batch (leading axis of every leaf of ``args``),
+    each device running it on its slice (``shard_map``: no communication inside); ``consts`` (a
+    pytree) is replicated. Unlike :func:`shard_batch`, this does not leave the split to XLA's
+    partitioner, which replicates what it cannot split -- the compiled model's custom calls
+    (``backend="ffi"``): every device then ran the whole batch, with collectives in every step
+    (measured in the compiled HLO). Pass traced values as ``consts``, not by closure (a
+    closed-over array placed on the mesh clashes with shard_map's manual axes). Runs
+    ``batch_fn`` unsplit on one device or when the batch does not divide evenly."""
     mesh = mesh or batch_mesh()
     n_dev = mesh.devices.size
     leaves = jax.tree.leaves(args)
-    v = lambda c, *a: jax.vmap(lambda *x: fn(c, *x))(*a)
     if n_dev == 1 or not leaves or any(x.ndim == 0 or x.shape[0] % n_dev for x in leaves):
-        return v(consts, *args)
+        return batch_fn(consts, *args)
     spec = PartitionSpec("batch")
-    return jax.shard_map(v, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(args), out_specs=spec,
+    return jax.shard_map(batch_fn, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(args), out_specs=spec,
                          check_vma=False)(consts, *args)
+
+
+def vmap_sharded(fn, *args, consts=(), mesh: Mesh | None = None):
+    """``jax.vmap(lambda *a: fn(consts, *a))(*args)``, split over the devices by :func:`map_sharded`."""
+    return map_sharded(lambda c, *a: jax.vmap(lambda *x: fn(c, *x))(*a), *args, consts=consts, mesh=mesh)

@@ -55,19 +55,19 @@ def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
     loop = mj.LoopConfig(mode=mode, h=h, substeps=s["substeps"], disturbance_sigma=s["disturbance_sigma"],
                          checkpoint_every=t["checkpoint_every"])
     ref = RF.hand_to_mouth() if s["reference"] == "hand_to_mouth" else RF.sine()
-    return Scenario(backend=resolve_backend(s.get("backend", "auto"), mode),
+    return Scenario(
         controller=mj.get_controller(s["controller"]), reference=ref, duration=s["duration"], loop=loop,
         options=ControlOptions(memory_s=s["memory_s"]), robot=robot,
         nominal=mj.add_human_arm(robot, s["nominal_body_mass"]),
         body_mass=tuple(s["body_mass"]), friction_scale=tuple(s["friction_scale"]),
         weights=(l["ise_weight"], l["effort_weight"], l["chattering_weight"], l["workspace_weight"]),
-        risk_fraction=l["risk_fraction"],
+        risk_fraction=l["risk_fraction"], backend=resolve_backend(s["backend"], mode),
     )
 
 
 def resolve_backend(backend: str, mode: str) -> str:
-    """The rollout backend of a scenario. "auto": the compiled model (ffi) where it runs -- the sampled mode on a CPU with a C++
-    compiler -- else the XLA one. The two agree to rounding (tests/test_ffi_plant.py); on one CPU
+    """The rollout backend of a scenario. "auto": the compiled model (ffi) where it runs -- the
+    sampled mode on a CPU with a C++ compiler -- else the XLA one. The two agree to rounding (tests/test_ffi_plant.py); on one CPU
     core the compiled one makes value_and_grad of the default loss ~10x faster."""
     if mode != "sampled":  # (a sampled-mode config evaluated in the continuous mode, as the report does)
         return "native"
