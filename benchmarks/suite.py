@@ -10,6 +10,8 @@ Euler with --integrator euler: MuJoCo's default; every column then uses it).
   * ours-mjx: the same rollout with backend="mjx" (the plant stepped by mjx.step);
   * ours-ffi: the same rollout with backend="ffi" (the plant stepped by the C++ step of
     marse_jax.ffi_plant; CPU only, left out on a GPU);
+  * ours-pallas: the same rollout with backend="pallas" (the plant step and the model's inverse
+    dynamics as single Pallas kernels, marse_jax.pallas_plant; GPU only, left out on a CPU);
   * mjx-pd: the same arm (to_mjcf) under MJX, a plain joint PD, mjx.step (RK4) in a lax.scan, vmapped;
   * mujoco-c: the same arm with MuJoCo position actuators (the same PD in C), mujoco.rollout on all
     CPU threads, open-loop reference as ctrl;
@@ -223,7 +225,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=256, help="arm-steps per rollout (a multiple of --gl-block: the loop pads to whole blocks)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx ours-ffi mjx mujoco numpy")
+    ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx ours-ffi ours-pallas mjx mujoco numpy")
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"], help="plant step of ours (and of MuJoCo, MJX)")
     ap.add_argument("--gl-block", type=int, default=64, help="ControlOptions.gl_block of ours (0: one ring-buffer GL sum per step)")
     ap.add_argument("--peak-flops", type=float)
@@ -246,8 +248,17 @@ def main(argv=None):
           f"{args.integrator}, gl_block {args.gl_block}")
     if gpu and "ours-ffi" not in args.skip:
         args.skip.append("ours-ffi")  # the ffi plant is a CPU kernel
-    print(f"{'batch':>7} | {'ours':>10} {'(compile)':>9} | {'ours-mjx':>10} {'(compile)':>9} | {'ours-ffi':>10} {'(compile)':>9} | "
-          f"{'mjx-pd':>10} {'(compile)':>9} | {'mujoco-c':>10} | {'ours/mjx':>8} {'ours/C':>7} {'ffi/C':>7} | roofline")
+    if not gpu and "ours-pallas" not in args.skip:
+        args.skip.append("ours-pallas")  # off a GPU Pallas runs in its interpreter: correct, not a benchmark
+    # (name, key of its rate in a row, has a compile time)
+    columns = [(n, k, c) for n, k, c in (("ours", "ours", True), ("ours-mjx", "ours_mjx", True), ("ours-ffi", "ours_ffi", True),
+                                          ("ours-pallas", "ours_pallas", True), ("mjx-pd", "mjx_pd", True), ("mujoco-c", "mujoco_c", False))
+               if (n if n != "mjx-pd" else "mjx") not in args.skip and (n if n != "mujoco-c" else "mujoco") not in args.skip]
+    ratios = [(a, b) for a in ("ours", "ours_ffi", "ours_pallas") for b in ("mjx_pd", "mujoco_c")
+              if any(k == a for _, k, _ in columns) and any(k == b for _, k, _ in columns)]
+    short = {"ours": "ours", "ours_ffi": "ffi", "ours_pallas": "pallas", "mjx_pd": "mjx", "mujoco_c": "C"}
+    print(" | ".join([f"{'batch':>7}"] + [f"{n:>10}" + (f" {'(compile)':>9}" if c else "") for n, _, c in columns]
+                     + [" ".join(f"{short[a] + '/' + short[b]:>9}" for a, b in ratios), "roofline"]))
     rows = []
     np_rate = None if "numpy" in args.skip else numpy_loop(min(args.steps, 2000))
 
@@ -266,12 +277,10 @@ def main(argv=None):
                 bound = min(peak_flops / max(cost["flops"], 1e-30), peak_bw / max(cost["bytes"], 1e-30))
                 row["roofline_steps_per_s"] = bound
                 row["roofline_fraction"] = r / bound
-        if "ours-mjx" not in args.skip:
-            c, r, _ = ours(B, args.steps, dtype, args.reps, backend="mjx", integrator=args.integrator, gl_block=args.gl_block)
-            row.update(ours_mjx_steps_per_s=r, ours_mjx_compile_s=c)
-        if "ours-ffi" not in args.skip:
-            c, r, _ = ours(B, args.steps, dtype, args.reps, backend="ffi", integrator=args.integrator, gl_block=args.gl_block)
-            row.update(ours_ffi_steps_per_s=r, ours_ffi_compile_s=c)
+        for name, backend in (("ours-mjx", "mjx"), ("ours-ffi", "ffi"), ("ours-pallas", "pallas")):
+            if name not in args.skip:
+                c, r, _ = ours(B, args.steps, dtype, args.reps, backend=backend, integrator=args.integrator, gl_block=args.gl_block)
+                row.update({f"ours_{backend}_steps_per_s": r, f"ours_{backend}_compile_s": c})
         if "mjx" not in args.skip:
             c, r = mjx_pd(B, args.steps, dtype, args.reps)
             row.update(mjx_pd_steps_per_s=r, mjx_pd_compile_s=c)
@@ -281,13 +290,12 @@ def main(argv=None):
         rows.append(row)
         g = lambda k: row.get(k)
         fmt = lambda v: f"{v:10.3g}" if v else f"{'-':>10}"
-        ratio = lambda a, b: f"{a / b:8.2f}" if a and b else f"{'-':>8}"
         roof = f"{100 * row['roofline_fraction']:.1f} % of {row['roofline_steps_per_s']:.3g}" if "roofline_fraction" in row else (
             f"{cost['flops']:.3g} FLOP, {cost['bytes']:.3g} B per step" if g("ours_cost_per_step") else "")
-        print(f"{B:7d} | {fmt(g('ours_steps_per_s'))} {g('ours_compile_s') or 0:9.1f} | {fmt(g('ours_mjx_steps_per_s'))} "
-              f"{g('ours_mjx_compile_s') or 0:9.1f} | {fmt(g('ours_ffi_steps_per_s'))} {g('ours_ffi_compile_s') or 0:9.1f} | {fmt(g('mjx_pd_steps_per_s'))} "
-              f"{g('mjx_pd_compile_s') or 0:9.1f} | {fmt(g('mujoco_c_steps_per_s'))} | {ratio(g('ours_steps_per_s'), g('mjx_pd_steps_per_s'))} "
-              f"{ratio(g('ours_steps_per_s'), g('mujoco_c_steps_per_s')):>7} {ratio(g('ours_ffi_steps_per_s'), g('mujoco_c_steps_per_s')):>7} | {roof}", flush=True)
+        cells = [f"{B:7d}"] + [fmt(g(f"{k}_steps_per_s")) + (f" {g(f'{k}_compile_s') or 0:9.1f}" if c else "") for _, k, c in columns]
+        rat = lambda a, b: f"{a / b:9.2f}" if a and b else f"{'-':>9}"
+        cells += [" ".join(rat(g(f"{a}_steps_per_s"), g(f"{b}_steps_per_s")) for a, b in ratios), roof]
+        print(" | ".join(cells), flush=True)
         write(rows)  # after every row: a run cut off by a time limit keeps the batches it finished
     if np_rate:
         print(f"numpy loop over mj_step (one arm, Python): {np_rate:.3g} arm-steps/s")

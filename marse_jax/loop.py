@@ -32,7 +32,7 @@ from .controllers import ControlOptions, Controller, Gains, LawContext
 from .params import N_JOINTS, ArmParams
 
 MODES = ("continuous", "sampled")
-BACKENDS = ("native", "mjx", "ffi")
+BACKENDS = ("native", "mjx", "ffi", "pallas")
 
 
 class Trajectory(NamedTuple):
@@ -151,15 +151,24 @@ def rollout(
     same model as the native one (equal to rounding), ~4x faster per RK4 step on one core, with
     compiled reverse mode too.
 
+    ``backend="pallas"`` (GPU; sampled mode): the same two as single Pallas kernels
+    (:mod:`marse_jax.pallas_plant`: one launch per substep for the whole batch instead of ~150 XLA
+    kernels); the parameters of the plant and of the nominal model must be concrete (compiled in).
+    Off a GPU it runs in Pallas' interpreter (for tests only: slow).
+
     ``disturbance_scale`` (traced, default 1) multiplies ``cfg.disturbance_sigma``: a per-rollout
     disturbance level for Monte-Carlo draws."""
     cfg.validate()
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")
+    if backend in ("ffi", "pallas") and cfg.mode != "sampled":
+        raise ValueError(f"backend={backend!r} steps the plant of the sampled-data loop; the continuous mode's implicit "
+                         "step needs M and the bias forces: use backend='native' there")
+    if backend == "pallas":
+        from .pallas_plant import constants
+
+        constants(plant_params), constants(nominal)  # refused here, naming the fix, if traced
     if backend == "ffi":
-        if cfg.mode != "sampled":
-            raise ValueError("backend='ffi' steps the plant of the sampled-data loop; the continuous mode's implicit "
-                             "step needs M and the bias forces: use backend='native' there")
         from .ffi_plant import available
 
         ok, why = available()
@@ -333,6 +342,8 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
     # The model part M a + b in one Newton-Euler pass of the nominal model at the measured state.
     if backend == "ffi":
         from .ffi_plant import inverse_dynamics as model_id
+    elif backend == "pallas":
+        from .pallas_plant import inverse_dynamics as model_id
     else:
         model_id = dynamics.inverse_dynamics
     u = plant.saturate(law.at(ctx.e, ctx.ed, lambda a: model_id(nominal, y, v, a)), plant_params.torque_limit)
@@ -347,10 +358,12 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
             q_, v_ = c
             return mjx_plant.step(mjx_model, q_, v_, u - plant.joint_friction(plant_params, v_, cfg.friction_smooth) - E), None
         if backend == "ffi":
-            from . import ffi_plant
-
-            return ffi_plant.step(plant_params, *c, u, hp, method=cfg.integrator, external=E, friction_smooth=cfg.friction_smooth), None
-        return plant.step(plant_params, *c, u, hp, method=cfg.integrator, external=E, friction_smooth=cfg.friction_smooth), None
+            from .ffi_plant import step as plant_step
+        elif backend == "pallas":
+            from .pallas_plant import step as plant_step
+        else:
+            plant_step = plant.step
+        return plant_step(plant_params, *c, u, hp, method=cfg.integrator, external=E, friction_smooth=cfg.friction_smooth), None
 
     (q1, v1), _ = jax.lax.scan(sub, (q, v), None, length=cfg.substeps)
     return (q1, v1, y, st1), (tk, q, v, r, r - q, u, s)
