@@ -186,6 +186,7 @@ def rollout(
         raise ValueError(f"duration = {duration} s is shorter than one step of {h} s")
     q = jnp.zeros(N_JOINTS, dt) if q0 is None else jnp.asarray(q0, dt)
     v = jnp.zeros(N_JOINTS, dt) if qd0 is None else jnp.asarray(qd0, dt)
+    reference = _in_dtype(reference, dt)
     r0, rd0, _ = reference(jnp.asarray(0.0, dt))
     e0, ed0 = r0 - q, rd0 - v
     st = controller.init(nominal, gains, h, options, e0, ed0)
@@ -295,6 +296,16 @@ def rollout(
         div, t_div, j_div = _flags_until(outs, n, cfg, t_div, j_div, div)
     t, qs, vs, rs, es, us, ss = outs
     return Trajectory(t, qs, vs, rs, es, us, ss, div, t_div, j_div)
+
+
+def _in_dtype(reference, dt):
+    """The reference with its outputs in the rollout's dtype (a reference built from float64 tables
+    would otherwise promote a float32 loop to float64 when x64 is enabled)."""
+
+    def ref(t):
+        return tuple(jnp.asarray(x, dt) for x in reference(t))
+
+    return ref
 
 
 def _flags_until(outs, n, cfg, t_div, j_div, div):
