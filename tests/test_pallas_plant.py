@@ -1,0 +1,135 @@
+"""The Pallas plant (marse_jax.pallas_plant: the plant step and the model's inverse dynamics as single
+kernels) against MuJoCo, the XLA step and finite differences. Off a GPU the kernels run in Pallas'
+interpreter (the same kernel program, evaluated by XLA:CPU); that the kernels lower for CUDA
+(Triton) is checked without a GPU. Timings: benchmarks/pallas_plant.py and suite.py on a GPU."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import marse_jax as mj
+from marse_jax import pallas_plant, plant
+from marse_jax.references import hand_to_mouth
+
+
+def _params():
+    p = mj.add_human_arm(mj.etsmarse_params(), 75.0)
+    return p._replace(friction_viscous=p.friction_viscous + 0.3, friction_coulomb=p.friction_coulomb + 0.2)
+
+
+def _mujoco_terms(p, qs, vs):
+    m = mujoco.MjModel.from_xml_string(mj.to_mjcf(p))
+    d = mujoco.MjData(m)
+    for q, v in zip(qs, vs):
+        d.qpos[:], d.qvel[:] = q, v
+        mujoco.mj_forward(m, d)
+        M = np.zeros((7, 7))
+        mujoco.mj_fullM(m, d, M)
+        yield M, d.qfrc_bias.copy()
+
+
+def test_equation_of_motion_and_inverse_dynamics_match_mujoco():
+    """At 40 random states (angles over the whole circle, speeds to 3 rad/s): one Euler step gives
+    qdd = (qd' - qd) / h, and MuJoCo's M qdd + bias must give back the torque minus friction and
+    disturbance; the inverse dynamics kernel must equal MuJoCo's M qdd + bias."""
+    p = _params()
+    rng = np.random.default_rng(3)
+    n, h = 40, 1e-3
+    qs, vs = rng.uniform(-np.pi, np.pi, (n, 7)), rng.uniform(-3, 3, (n, 7))
+    taus, ext, acc = rng.normal(0, 5, (n, 7)), rng.normal(0, 0.5, (n, 7)), rng.normal(0, 5, (n, 7))
+    _, v1 = jax.jit(jax.vmap(lambda q, v, t, e: pallas_plant.step(p, q, v, t, h, "euler", e)))(qs, vs, taus, ext)
+    tau_id = np.asarray(jax.jit(jax.vmap(lambda *x: pallas_plant.inverse_dynamics(p, *x)))(qs, vs, acc))
+    qdd = (np.asarray(v1) - vs) / h
+    for k, (M, bias) in enumerate(_mujoco_terms(p, qs, vs)):
+        F = np.asarray(plant.joint_friction(p, vs[k]))
+        resid = M @ qdd[k] + bias - (taus[k] - F - ext[k])
+        assert np.max(np.abs(resid)) < 1e-9 * (1 + np.max(np.abs(taus[k]))), f"state {k}: residual {np.max(np.abs(resid)):.2e}"
+        np.testing.assert_allclose(tau_id[k], M @ acc[k] + bias, rtol=0, atol=1e-10, err_msg=f"state {k}")
+
+
+@pytest.mark.parametrize("method,smooth", [("euler", 0.05), ("rk4", 0.0)])
+def test_equals_the_xla_step(method, smooth):
+    """Batches that are no multiple of the kernel's block (70 arms in blocks of 32), nested vmaps
+    (one axis each, the torque shared by one of them), one arm unbatched."""
+    p = _params()
+    rng = np.random.default_rng(0)
+    q, v, t, e = (jnp.asarray(rng.normal(size=(70, 7))) for _ in range(4))
+    run = lambda f, **kw: jax.jit(jax.vmap(lambda a, b, c, d: f(p, a, b, c, 1e-3, method, d, smooth, **kw)))(q, v, t, e)
+    (qa, va), (qb, vb) = run(plant.step), run(pallas_plant.step, block=32)
+    np.testing.assert_allclose(qb, qa, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(vb, va, rtol=0, atol=1e-11)
+    assert float(jnp.max(jnp.abs(vb - v))) > 1e-4  # the step moved the arms
+    nested = lambda f: jax.vmap(jax.vmap(lambda a, b, c: f(p, a, b, c, 1e-3, method), (0, 0, None)), (0, 0, 0))(
+        q[:60].reshape(6, 10, 7), v[:60].reshape(6, 10, 7), t[:6])
+    for x, y in zip(nested(pallas_plant.step), nested(plant.step)):
+        assert x.shape == (6, 10, 7)
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
+    for x, y in zip(pallas_plant.step(p, q[0], v[0], t[0], 1e-3, method), plant.step(p, q[0], v[0], t[0], 1e-3, method)):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+def test_gradient_matches_finite_differences(method):
+    """Reverse mode (the XLA form's VJP in the backward pass) against central differences of the
+    kernel itself, with respect to q, qd, tau and the disturbance."""
+    p = _params()
+    rng = np.random.default_rng(2)
+    q, v, t, e = (jnp.asarray(rng.normal(size=7)) for _ in range(4))
+    w = jnp.asarray(rng.normal(size=(2, 7)))
+    loss = jax.jit(lambda *a: sum(jnp.dot(w[i], x) for i, x in enumerate(pallas_plant.step(p, a[0], a[1], a[2], 1e-2, method, a[3], 0.05))))
+    args = (q, v, t, e)
+    grads = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
+    eps = 1e-6
+    for arg, g in enumerate(grads):
+        for j in range(7):
+            hi, lo = list(args), list(args)
+            hi[arg], lo[arg] = args[arg].at[j].add(eps), args[arg].at[j].add(-eps)
+            fd = (loss(*hi) - loss(*lo)) / (2 * eps)
+            assert abs(float(g[j]) - float(fd)) <= 1e-6 * (1 + abs(float(fd))), f"argument {arg}, component {j}: {g[j]} vs {fd}"
+
+
+def test_rollout_with_pallas_backend_equals_native():
+    """A batch of closed loops (boundary-layer sign, smooth friction: Lipschitz, so the two forms must
+    agree to rounding; see tests/test_ffi_plant.py for why not the exact sign); traced parameters
+    and the continuous mode are refused naming the fix."""
+    p = _params()
+    ctrl = mj.get_controller("NCFPIDSMC")
+    g = mj.paper_gains()
+    ref = hand_to_mouth()
+    cfg = mj.LoopConfig(mode="sampled", substeps=2, disturbance_sigma=0.5, friction_smooth=0.01)
+    opts = mj.ControlOptions(sign="tanh", gl_block=16)
+    keys = jax.random.split(jax.random.key(0), 3)
+    run = lambda be: jax.jit(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.3, k, cfg=cfg, options=opts, backend=be)))(keys)
+    a, b = run("native"), run("pallas")
+    np.testing.assert_allclose(b.q, a.q, atol=1e-10)
+    np.testing.assert_allclose(b.u, a.u, atol=1e-8)
+    assert float(jnp.max(jnp.abs(a.q))) > 1e-2
+    with pytest.raises(ValueError, match="continuous"):
+        mj.rollout(p, p, ctrl, g, ref, 0.1, keys[0], cfg=mj.LoopConfig(mode="continuous"), backend="pallas")
+    with pytest.raises(ValueError, match="concrete.*backend='native'"):
+        jax.jit(lambda m: mj.rollout(p._replace(mass=m), p, ctrl, g, ref, 0.05, keys[0], cfg=cfg, backend="pallas"))(p.mass)
+    with pytest.raises(ValueError, match="end in 7"):
+        pallas_plant.step(p, jnp.zeros(6), jnp.zeros(6), jnp.zeros(6), 1e-3)
+
+
+def test_kernels_lower_for_a_gpu():
+    """Every op of the kernels has a Triton lowering: lowering the float32 closed loop (both
+    integrators, exact and smooth friction) for CUDA succeeds without a GPU, with x64 off as on
+    the GPU (x64 on hid a Triton lowering failure of a select on the loop index, once)."""
+    with jax.enable_x64(False):
+        p = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _params())
+        g = mj.make_gains(dtype=jnp.float32, kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+        ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
+        keys = jax.random.split(jax.random.key(0), 256)
+        for integ, smooth in (("rk4", 0.0), ("euler", 0.01)):
+            cfg = mj.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5, integrator=integ, friction_smooth=smooth)
+            opts = mj.ControlOptions(memory_s=0.1, gl_block=16)
+            step = lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="pallas").q[-1]
+            original = pallas_plant._interpret
+            pallas_plant._interpret = lambda interpret: False  # the Triton kernels, as on a GPU
+            try:
+                text = jax.jit(jax.vmap(step)).trace(keys).lower(lowering_platforms=("cuda",)).as_text()
+            finally:
+                pallas_plant._interpret = original
+            assert text.count("triton") >= 2, f"{integ}: expected the step and inverse dynamics kernels"
