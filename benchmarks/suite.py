@@ -258,7 +258,7 @@ def main(argv=None):
               if any(k == a for _, k, _ in columns) and any(k == b for _, k, _ in columns)]
     short = {"ours": "ours", "ours_ffi": "ffi", "ours_pallas": "pallas", "mjx_pd": "mjx", "mujoco_c": "C"}
     print(" | ".join([f"{'batch':>7}"] + [f"{n:>10}" + (f" {'(compile)':>9}" if c else "") for n, _, c in columns]
-                     + [" ".join(f"{short[a] + '/' + short[b]:>9}" for a, b in ratios), "roofline"]))
+                     + ([" ".join(f"{short[a] + '/' + short[b]:>9}" for a, b in ratios)] if ratios else []) + ["roofline"]))
     rows = []
     np_rate = None if "numpy" in args.skip else numpy_loop(min(args.steps, 2000))
 
@@ -281,6 +281,9 @@ def main(argv=None):
             if name not in args.skip:
                 c, r, _ = ours(B, args.steps, dtype, args.reps, backend=backend, integrator=args.integrator, gl_block=args.gl_block)
                 row.update({f"ours_{backend}_steps_per_s": r, f"ours_{backend}_compile_s": c})
+        if "roofline_steps_per_s" in row and row.get("ours_pallas_steps_per_s"):
+            # the same arithmetic asked of the device, in one kernel: the same bound
+            row["pallas_roofline_fraction"] = row["ours_pallas_steps_per_s"] / row["roofline_steps_per_s"]
         if "mjx" not in args.skip:
             c, r = mjx_pd(B, args.steps, dtype, args.reps)
             row.update(mjx_pd_steps_per_s=r, mjx_pd_compile_s=c)
@@ -290,11 +293,12 @@ def main(argv=None):
         rows.append(row)
         g = lambda k: row.get(k)
         fmt = lambda v: f"{v:10.3g}" if v else f"{'-':>10}"
-        roof = f"{100 * row['roofline_fraction']:.1f} % of {row['roofline_steps_per_s']:.3g}" if "roofline_fraction" in row else (
+        roof = (f"{100 * row['roofline_fraction']:.1f} % of {row['roofline_steps_per_s']:.3g}"
+                + (f" (pallas {100 * row['pallas_roofline_fraction']:.1f} %)" if "pallas_roofline_fraction" in row else "")) if "roofline_fraction" in row else (
             f"{cost['flops']:.3g} FLOP, {cost['bytes']:.3g} B per step" if g("ours_cost_per_step") else "")
         cells = [f"{B:7d}"] + [fmt(g(f"{k}_steps_per_s")) + (f" {g(f'{k}_compile_s') or 0:9.1f}" if c else "") for _, k, c in columns]
         rat = lambda a, b: f"{a / b:9.2f}" if a and b else f"{'-':>9}"
-        cells += [" ".join(rat(g(f"{a}_steps_per_s"), g(f"{b}_steps_per_s")) for a, b in ratios), roof]
+        cells += ([" ".join(rat(g(f"{a}_steps_per_s"), g(f"{b}_steps_per_s")) for a, b in ratios)] if ratios else []) + [roof]
         print(" | ".join(cells), flush=True)
         write(rows)  # after every row: a run cut off by a time limit keeps the batches it finished
     if np_rate:
