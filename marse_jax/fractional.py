@@ -34,6 +34,14 @@ import jax.numpy as jnp
 MU_RANGE = (-2.0, 3.0)
 
 
+def _einsum(*args):
+    """jnp.einsum at full float32 precision. On a GPU, XLA's default precision lets float32 products
+    run in TF32 (10-bit mantissa); the GL weights span 1 .. h^-mu (3e4 for D^1.5 at 1 kHz) and the
+    sums cancel, so TF32 wrecks them: measured on one H100 (benchmarks/pallas_plant.py
+    --closed-loop), a float32 closed loop then left the float64 one by 0.55 rad within 1 s."""
+    return jnp.einsum(*args, precision=jax.lax.Precision.HIGHEST)
+
+
 def gl_weights(mu, L: int, dtype=None):
     """The L Grünwald–Letnikov weights w_r = (-1)^r binom(mu, r) of eq (35)-(36).
 
@@ -68,7 +76,7 @@ def gl_derivative(x, mu, h, memory: int | None = None, method: str = "fft"):
     L = n if memory is None else min(int(memory), n)
     w = gl_weights(mu, L, dtype=x.dtype) * jnp.asarray(h, x.dtype) ** (-jnp.asarray(mu, x.dtype))
     if method == "toeplitz":
-        return jnp.einsum("kj,...j->...k", _toeplitz_lower(w, n), x)
+        return _einsum("kj,...j->...k", _toeplitz_lower(w, n), x)
     if method == "fft":
         size = 1 << (n + L - 1).bit_length()
         X = jnp.fft.rfft(x, size, axis=-1)
@@ -123,7 +131,7 @@ def gl_stream_peek(state: GLStream, x, table):
     """D^mu_j at the step that ``x`` would be pushed, without changing the state: shape S + (n,)."""
     hist = gl_stream_push(state.history, state.count, x)
     coeff = _aligned(table, state.count, state.history.shape[-1])  # (n, L)
-    return jnp.einsum("...l,nl->...n", hist, coeff), hist
+    return _einsum("...l,nl->...n", hist, coeff), hist
 
 
 def gl_stream_past(state: GLStream, table):
@@ -135,7 +143,7 @@ def gl_stream_past(state: GLStream, table):
     steps back, which the zeroed lag-0 weight removes, so no copy of the history is made.
     """
     coeff = _aligned(table, state.count, state.history.shape[-1])  # S' + (n, L)
-    return jnp.einsum("...l,...nl->...n", state.history, coeff)
+    return _einsum("...l,...nl->...n", state.history, coeff)
 
 
 def gl_past_tables(orders, h, L: int, dtype=jnp.float64):
@@ -167,15 +175,15 @@ def gl_past(history, count, orders, table, dtable):
 def _gl_past_fwd(history, count, orders, table, dtable):
     L = history.shape[-1]
     coeff, dcoeff = _aligned(table, count, L), _aligned(dtable, count, L)
-    y = jnp.einsum("...l,...nl->...n", history, coeff)
-    dy = jnp.einsum("...l,...nl->...n", history, dcoeff)
+    y = _einsum("...l,...nl->...n", history, coeff)
+    dy = _einsum("...l,...nl->...n", history, dcoeff)
     return y, (count, dy, table)
 
 
 def _gl_past_bwd(res, g):
     count, dy, table = res
     coeff = _aligned(table, count, table.shape[-1] // 2)
-    ct_hist = jnp.einsum("...n,...nl->...l", g, coeff)
+    ct_hist = _einsum("...n,...nl->...l", g, coeff)
     return ct_hist, None, g * dy, None, None
 
 
@@ -253,7 +261,7 @@ def gl_block_past(state: GLBlocks):
     i = state.count % b
     near = jax.lax.dynamic_slice_in_dim(state.near, i, b, axis=-1)  # S' + (n, b): lag i - position
     far = jax.lax.dynamic_index_in_dim(state.far, i, axis=-1, keepdims=False)
-    return far + jnp.einsum("...nb,...b->...n", near, state.rbuf)
+    return far + _einsum("...nb,...b->...n", near, state.rbuf)
 
 
 def gl_block_push(state: GLBlocks, x) -> GLBlocks:
@@ -271,7 +279,7 @@ def gl_block_flush(state: GLBlocks) -> GLBlocks:
     b = state.rbuf.shape[-1]
     X = jnp.fft.rfft(jnp.flip(state.rbuf, -1), n=2 * b, axis=-1)  # S + (b+1,)
     fdl = jnp.concatenate([X[..., None, :], state.fdl[..., :-1, :]], axis=-2)
-    Y = jnp.einsum("...npf,...pf->...nf", state.spec, fdl)
+    Y = _einsum("...npf,...pf->...nf", state.spec, fdl)
     far = jnp.fft.irfft(Y, n=2 * b, axis=-1)[..., b - 1 : 2 * b - 1].astype(state.far.dtype)
     return state._replace(fdl=fdl, far=far)
 
@@ -304,7 +312,7 @@ def gl_blocked(x, mu, h, memory: int, block: int):
     past0 = jnp.zeros(lead + (L - 1,), x.dtype)
 
     def body(past, blk):
-        y = jnp.einsum("ij,...j->...i", near, blk) + jnp.einsum("ij,...j->...i", far, past)
+        y = _einsum("ij,...j->...i", near, blk) + _einsum("ij,...j->...i", far, past)
         past = jnp.concatenate([past, blk], axis=-1)[..., b:]
         return past, y
 

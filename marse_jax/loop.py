@@ -158,6 +158,13 @@ def rollout(
 
     ``disturbance_scale`` (traced, default 1) multiplies ``cfg.disturbance_sigma``: a per-rollout
     disturbance level for Monte-Carlo draws."""
+    with jax.default_matmul_precision("highest"):  # float32 products in float32, not TF32, on a GPU (fractional._einsum)
+        return _rollout(plant_params, nominal, controller, gains, reference, duration, key, cfg, options, q0, qd0,
+                        backend, mjx_model, disturbance_scale)
+
+
+def _rollout(plant_params, nominal, controller, gains, reference, duration, key, cfg, options, q0, qd0, backend,
+             mjx_model, disturbance_scale) -> Trajectory:
     cfg.validate()
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")
