@@ -217,3 +217,25 @@ def test_order_range_check():
     with pytest.raises(ValueError, match="outside"):
         fr.check_order("mu", float("nan"))
     fr.check_order("mu", 1.5)
+
+
+def test_float32_closed_loop_asks_for_full_precision_products():
+    """Every dot product of a float32 closed loop (GL sums per step and in blocks, controller) is
+    lowered with precision HIGHEST: on a GPU the default lets float32 products run in TF32, and the
+    GL sums (weights 1 .. 3e4, cancelling) then took a float32 loop 0.55 rad away from float64 within
+    1 s (one H100, benchmarks/pallas_plant.py --closed-loop; 0.047 rad -- the exact sign's switching --
+    with HIGHEST). A CPU has no TF32, so this checks what is asked of the compiler."""
+    import marse_jax as mj
+    from marse_jax.references import hand_to_mouth
+
+    with jax.enable_x64(False):
+        p = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), mj.add_human_arm(mj.etsmarse_params(), 75.0))
+        g = mj.make_gains(dtype=jnp.float32, kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+        ref, ctrl = hand_to_mouth(), mj.get_controller("NCFPIDSMC")
+        cfg = mj.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5)
+        for block in (0, 16):
+            opts = mj.ControlOptions(memory_s=0.1, gl_block=block)
+            text = jax.jit(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts).q).lower(jax.random.key(0)).as_text()
+            dots = [line for line in text.splitlines() if "dot_general" in line]
+            assert dots, "expected the GL sums as dot products"
+            assert all("precision = [HIGHEST, HIGHEST]" in line for line in dots), [d[:160] for d in dots if "HIGHEST" not in d]
