@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import marse_jax as mj
+from fd import assert_grad_matches_fd
 from marse_jax import ffi_plant, plant
 from marse_jax.references import hand_to_mouth
 
@@ -86,14 +87,7 @@ def test_gradient_matches_finite_differences(method, smooth):
                                                   enumerate(ffi_plant.step(p._replace(mass=m_), q_, v_, t_, 1e-2, method, e_, smooth))))
     args = (q, v, t, e, p.mass)
     argnums = (0, 1, 2, 3, 4) if method == "euler" else (0, 1, 2, 3)  # masses: the XLA VJP, compiled once
-    grads = jax.grad(loss, argnums=argnums)(*args)
-    eps = 1e-6
-    for arg, g in zip(argnums, grads):
-        for j in range(7):
-            hi, lo = list(args), list(args)
-            hi[arg], lo[arg] = args[arg].at[j].add(eps), args[arg].at[j].add(-eps)
-            fd = (loss(*hi) - loss(*lo)) / (2 * eps)
-            assert abs(float(g[j]) - float(fd)) <= 1e-6 * (1 + abs(float(fd))), f"argument {arg}, component {j}: {g[j]} vs {fd}"
+    assert_grad_matches_fd(loss, args, argnums)
 
 
 def test_adjoint_equals_the_xla_vjp_batched():
@@ -169,11 +163,4 @@ def test_inverse_dynamics_matches_mujoco_and_its_gradient_finite_differences():
     w = jnp.asarray(rng.normal(size=7))
     loss = jax.jit(lambda a, b, c: jnp.dot(w, ffi_plant.inverse_dynamics(p, a, b, c)))
     args = tuple(jnp.asarray(x[0]) for x in (qs, vs, acc))
-    grads = jax.grad(loss, argnums=(0, 1, 2))(*args)
-    eps = 1e-6
-    for arg, g in enumerate(grads):
-        for j in range(7):
-            hi, lo = list(args), list(args)
-            hi[arg], lo[arg] = args[arg].at[j].add(eps), args[arg].at[j].add(-eps)
-            fd = (loss(*hi) - loss(*lo)) / (2 * eps)
-            assert abs(float(g[j]) - float(fd)) <= 1e-6 * (1 + abs(float(fd))), f"argument {arg}, component {j}"
+    assert_grad_matches_fd(loss, args, (0, 1, 2))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import marse_jax as mj
+from fd import assert_grad_matches_fd
 from marse_jax import pallas_plant, plant
 from marse_jax.references import hand_to_mouth
 
@@ -78,15 +79,7 @@ def test_gradient_matches_finite_differences(method):
     q, v, t, e = (jnp.asarray(rng.normal(size=7)) for _ in range(4))
     w = jnp.asarray(rng.normal(size=(2, 7)))
     loss = jax.jit(lambda *a: sum(jnp.dot(w[i], x) for i, x in enumerate(pallas_plant.step(p, a[0], a[1], a[2], 1e-2, method, a[3], 0.05))))
-    args = (q, v, t, e)
-    grads = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
-    eps = 1e-6
-    for arg, g in enumerate(grads):
-        for j in range(7):
-            hi, lo = list(args), list(args)
-            hi[arg], lo[arg] = args[arg].at[j].add(eps), args[arg].at[j].add(-eps)
-            fd = (loss(*hi) - loss(*lo)) / (2 * eps)
-            assert abs(float(g[j]) - float(fd)) <= 1e-6 * (1 + abs(float(fd))), f"argument {arg}, component {j}: {g[j]} vs {fd}"
+    assert_grad_matches_fd(loss, (q, v, t, e), (0, 1, 2, 3))
 
 
 def test_rollout_with_pallas_backend_equals_native():
