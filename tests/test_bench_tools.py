@@ -31,3 +31,21 @@ def test_census_finds_each_scan_and_its_trip_count():
     outer = next(r for r in rows if r["trip_count"] == 7)
     assert outer["ops"].get("while", 0) + outer["ops"].get("call", 0) >= 1  # XLA:CPU may wrap the inner loop in a call
 
+
+
+def test_traffic_counts_result_and_operand_bytes():
+    """A loop body of known shapes: an elementwise op on a (100, 8) float32 carry reads 3200 B and
+    writes 3200 B per iteration; the bookkeeping ops (get-tuple-element, tuple) count nothing."""
+    from benchmarks.kernels import computations, traffic
+
+    def f(x):
+        return jax.lax.fori_loop(0, 3, lambda i, c: jnp.sin(c) * 2.0, x)
+
+    hlo = jax.jit(f).lower(jnp.ones((100, 8), jnp.float32)).compile().as_text()
+    rows = census(hlo)
+    assert len(rows) == 1
+    body = computations(hlo)[rows[0]["body"]]
+    t = traffic(body)
+    big = [r for r in t["top"] if r["bytes"] >= 6400]
+    assert big and all(r["op"] in ("fusion", "sine", "multiply") for r in big), t
+    assert 6400 <= t["bytes"] <= 6400 + 64, t  # the sine-and-scale pass, plus the loop counter's few bytes
