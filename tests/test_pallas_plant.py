@@ -126,3 +126,25 @@ def test_kernels_lower_for_a_gpu():
             finally:
                 pallas_plant._interpret = original
             assert text.count("triton") >= 2, f"{integ}: expected the step and inverse dynamics kernels"
+
+
+@pytest.mark.slow
+def test_closed_loop_gradient_equals_native():
+    """The gradient of a tracking cost through a batch of closed loops with the Pallas plant (its
+    backward pass is the XLA VJP) equals the native one (~45 s each to compile: marked slow)."""
+    p = _params()
+    ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
+    cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, friction_smooth=0.01, integrator="euler", substeps=1)
+    opts = mj.ControlOptions(sign="tanh", gl_block=16)
+    keys = jax.random.split(jax.random.key(0), 2)
+
+    def loss(kp, backend):
+        g = mj.make_gains(kp=kp, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+        tr = jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.064, k, cfg=cfg, options=opts, backend=backend))(keys)
+        return jnp.mean(tr.e ** 2)
+
+    kp = jnp.full(7, 20.0)
+    (va, ga), (vb, gb) = (jax.jit(jax.value_and_grad(lambda k, be=be: loss(k, be)))(kp) for be in ("native", "pallas"))
+    np.testing.assert_allclose(vb, va, rtol=1e-12)
+    np.testing.assert_allclose(gb, ga, rtol=1e-8, atol=1e-14)
+    assert float(jnp.max(jnp.abs(ga))) > 1e-5  # the gains move the cost (no saturation flattening it)
