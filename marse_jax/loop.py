@@ -153,7 +153,7 @@ def rollout(
 
     ``backend="pallas"`` (GPU; sampled mode): the same two as single Pallas kernels
     (:mod:`marse_jax.pallas_plant`: one launch per substep for the whole batch instead of ~150 XLA
-    kernels); the parameters of the plant and of the nominal model must be concrete (compiled in).
+    kernels); concrete parameters are compiled in, traced ones (parameter draws) are kernel operands.
     Off a GPU it runs in Pallas' interpreter (for tests only: slow).
 
     ``disturbance_scale`` (traced, default 1) multiplies ``cfg.disturbance_sigma``: a per-rollout
@@ -171,10 +171,6 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     if backend in ("ffi", "pallas") and cfg.mode != "sampled":
         raise ValueError(f"backend={backend!r} steps the plant of the sampled-data loop; the continuous mode's implicit "
                          "step needs M and the bias forces: use backend='native' there")
-    if backend == "pallas":
-        from .pallas_plant import constants
-
-        constants(plant_params), constants(nominal)  # refused here, naming the fix, if traced
     if backend == "ffi":
         from .ffi_plant import available
 

@@ -1,7 +1,7 @@
 """`marse-mc`: Monte-Carlo robustness of a gain set over draws of the person, the plant and the noise.
 
     marse-mc --gains FILE.toml [--controller NAME] [--seeds N] [--duration S] [--mode sampled|continuous]
-             [--backend native|mjx|ffi] [--chunk C] [--dtype float64|float32] [--out DIR]
+             [--backend native|mjx|ffi|pallas] [--chunk C] [--dtype float64|float32] [--out DIR]
 
 Each draw i (from ``fold_in(PRNGKey(seed), i)``, so a draw does not depend on chunking or sharding):
   * body mass of the person, uniform in --body-mass (anthropometric arm on the links, Winter);
@@ -280,8 +280,9 @@ def _parse(argv):
     ap.add_argument("--seeds", type=int, default=256, help="number of draws")
     ap.add_argument("--duration", type=float, default=2.0, help="s per rollout")
     ap.add_argument("--mode", default="sampled", choices=["sampled", "continuous"])
-    ap.add_argument("--backend", default="native", choices=["native", "mjx", "ffi"],
-                    help="plant dynamics: native (our jnp code), mjx (MuJoCo MJX), ffi (our model in C++, CPU, sampled mode)")
+    ap.add_argument("--backend", default="native", choices=["native", "mjx", "ffi", "pallas"],
+                    help="plant dynamics: native (our jnp code), mjx (MuJoCo MJX), ffi (our model in C++, CPU, sampled mode), "
+                         "pallas (our model as single Pallas kernels, GPU, sampled mode)")
     ap.add_argument("--reference", default="hand_to_mouth", choices=["hand_to_mouth", "sine"])
     ap.add_argument("--control-rate", type=float, default=1000.0)
     ap.add_argument("--substeps", type=int, default=2)
@@ -323,8 +324,8 @@ def _check(args):
         bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
     if args.gl_block < 0:
         bad("gl-block", f"{args.gl_block}", "give 0 (per-step GL sums) or a block of >= 1 steps")
-    if args.backend == "ffi" and args.mode != "sampled":
-        bad("backend", "ffi steps the sampled-data loop's plant", "use --mode sampled, or --backend native for the continuous mode")
+    if args.backend in ("ffi", "pallas") and args.mode != "sampled":
+        bad("backend", f"{args.backend} steps the sampled-data loop's plant", "use --mode sampled, or --backend native for the continuous mode")
 
 
 def main(argv=None):

@@ -20,10 +20,12 @@ Reverse mode: a ``custom_vjp`` whose backward pass is the VJP of the XLA form (t
 recomputed there), so gradients are those of :mod:`marse_jax.plant` and only the forward pass is
 faster.
 
-Limits: the plant parameters are compiled into the kernel as constants, so they must be concrete
-(closed over, not traced: no ``vmap`` over parameter draws, no gradient in them); such a use is
-refused with a message naming ``backend='native'``. Off a GPU the kernel runs in Pallas'
-interpreter (correct, slow: for tests).
+Parameters: when every field the step reads is concrete (closed over), they are compiled into
+the kernel as constants (the form ``benchmarks/suite.py`` times); when any is traced
+(``vmap`` over parameter draws in ``marse-mc`` / ``marse-tune``, or a gradient in them) they all go
+to the kernel as 22 more (..., 7) operands, one set per arm, and their cotangents come from the
+XLA VJP (this form is not timed on a GPU yet). Off a GPU the kernels run in Pallas' interpreter
+(correct, slow: for tests).
 """
 from __future__ import annotations
 
@@ -41,37 +43,85 @@ ROWS = 8  # joints padded to a power of two (Triton block shapes)
 BLOCK = 128  # arms per program
 
 
-def constants(params: ArmParams) -> dict:
-    """The parameters as float64 NumPy arrays (they become literals of the kernel); ValueError if traced."""
+KINEMATIC = ("alpha", "a", "d", "theta_offset", "gravity")
+DYNAMIC = ("mass", "com", "inertia", "friction_viscous", "friction_coulomb")
+
+
+def constants(params: ArmParams, fields=ArmParams._fields) -> dict:
+    """``fields`` of the parameters as float64 NumPy arrays (they become literals of the kernel);
+    ValueError if one is traced."""
     try:
-        return {k: np.asarray(getattr(params, k), np.float64) for k in ArmParams._fields}
+        return {k: np.asarray(getattr(params, k), np.float64) for k in fields}
     except jax.errors.TracerArrayConversionError as e:
-        raise ValueError("backend='pallas' compiles the plant parameters into its kernel, so they must be concrete "
-                         "(closed over, not traced by jit/vmap/grad: no parameter draws, no gradient in them); "
-                         "use backend='native' for that") from e
+        raise ValueError(f"parameters {fields} are traced; constants() needs concrete values") from e
 
 
 def _key(P: dict) -> tuple:
     return tuple((k, P[k].shape, P[k].tobytes()) for k in sorted(P))
 
 
-def _links(P, q):
-    """dynamics._links for a list of 7 (block,) joint-angle vectors, with constant parameters."""
-    out = []
-    for i in range(N_JOINTS):
-        th = q[i] + float(P["theta_offset"][i])
-        ct, st = jnp.cos(th), jnp.sin(th)
-        ca, sa = float(np.cos(P["alpha"][i])), float(np.sin(P["alpha"][i]))
-        R = (ct, -st, 0.0, ca * st, ca * ct, -sa, sa * st, sa * ct, ca)
-        p = (float(P["a"][i]), -sa * float(P["d"][i]), ca * float(P["d"][i]))
-        c = tuple(float(P["com"][i, k]) for k in range(3))
-        I = tuple(float(P["inertia"][i, r, k]) for r in range(3) for k in range(3))
-        out.append((R, p, c, I, float(P["mass"][i])))
+def _unkey(key) -> dict:
+    return {k: np.frombuffer(b, np.float64).reshape(s) for k, s, b in key}
+
+
+N_OPERANDS = 22  # traced parameters as kernel operands: 4 kinematic, 3 gravity, mass, 3 COM, 9 inertia, 2 friction
+N_OPERANDS_ID = 20  # without friction
+
+
+def _operands(params: ArmParams, dtype, friction=True):
+    """The parameters as kernel operands, each (..., 7): alpha, a, d, theta_offset, the gravity's
+    x, y, z (each repeated over the joints), mass, the COM's x, y, z, the 9 inertia entries
+    (row-major), and (``friction``) the viscous and Coulomb coefficients."""
+    f = lambda x: jnp.asarray(x, dtype)
+    g = f(params.gravity)
+    c, I = f(params.com), f(params.inertia)
+    out = [f(params.alpha), f(params.a), f(params.d), f(params.theta_offset)]
+    out += [jnp.broadcast_to(g[..., k, None], g.shape[:-1] + (N_JOINTS,)) for k in range(3)]
+    out += [f(params.mass)] + [c[..., k] for k in range(3)] + [I[..., r, k] for r in range(3) for k in range(3)]
+    if friction:
+        out += [f(params.friction_viscous), f(params.friction_coulomb)]
     return out
 
 
-def _gravity(P):
-    return tuple(float(x) for x in P["gravity"])
+class _Arm:
+    """The parameters the kernel code reads, per joint: Python floats (compiled in) or (block,)
+    vectors (kernel operands). ``ca``/``sa``: cos/sin of the twist."""
+
+    def __init__(self, alpha, a, d, offset, g, links, fv=None, fc=None, constant=False):
+        cos, sin = (np.cos, np.sin) if constant else (jnp.cos, jnp.sin)
+        self.ca, self.sa = [cos(x) for x in alpha], [sin(x) for x in alpha]
+        if constant:
+            self.ca, self.sa = [float(x) for x in self.ca], [float(x) for x in self.sa]
+        self.a, self.d, self.offset, self.g, self.links, self.fv, self.fc = a, d, offset, g, links, fv, fc
+
+    @classmethod
+    def from_constants(cls, P):
+        fl = lambda x: [float(v) for v in x]
+        links = [(float(P["mass"][i]), tuple(float(P["com"][i, k]) for k in range(3)),
+                  tuple(float(P["inertia"][i, r, k]) for r in range(3) for k in range(3))) for i in range(N_JOINTS)]
+        fv, fc = (fl(P["friction_viscous"]), fl(P["friction_coulomb"])) if "friction_viscous" in P else (None, None)
+        return cls(fl(P["alpha"]), fl(P["a"]), fl(P["d"]), fl(P["theta_offset"]), tuple(fl(P["gravity"])), links, fv, fc, constant=True)
+
+    @classmethod
+    def from_operands(cls, rows):
+        """From the kernel's operand rows (lists of 7 vectors each), in the order of :func:`_operands`."""
+        links = [(rows[7][i], tuple(rows[8 + k][i] for k in range(3)), tuple(rows[11 + k][i] for k in range(9))) for i in range(N_JOINTS)]
+        fv, fc = (rows[20], rows[21]) if len(rows) > 20 else (None, None)
+        return cls(rows[0], rows[1], rows[2], rows[3], tuple(rows[4 + k][0] for k in range(3)), links, fv, fc)
+
+
+def _links(arm: _Arm, q):
+    """dynamics._links for a list of 7 (block,) joint-angle vectors."""
+    out = []
+    for i in range(N_JOINTS):
+        th = q[i] + arm.offset[i]
+        ct, st = jnp.cos(th), jnp.sin(th)
+        ca, sa = arm.ca[i], arm.sa[i]
+        R = (ct, -st, 0.0, ca * st, ca * ct, -sa, sa * st, sa * ct, ca)
+        p = (arm.a[i], -sa * arm.d[i], ca * arm.d[i])
+        m, c, I = arm.links[i]
+        out.append((R, p, c, I, m))
+    return out
 
 
 def _sign(x, smooth):
@@ -80,22 +130,22 @@ def _sign(x, smooth):
     return jnp.where(x > 0, 1.0, jnp.where(x < 0, -1.0, 0.0)).astype(x.dtype)
 
 
-def _acceleration(P, q, v, f, smooth):
+def _acceleration(arm: _Arm, q, v, f, smooth):
     """qdd = M^-1 (f - F(v) - C v - G) (eq 3) for lists of (block,) vectors; f = tau - E."""
-    links = _links(P, q)
-    b = D._newton_euler(links, v, None, _gravity(P))
-    fr = [float(P["friction_viscous"][j]) * v[j] + float(P["friction_coulomb"][j]) * _sign(v[j], smooth) for j in range(N_JOINTS)]
+    links = _links(arm, q)
+    b = D._newton_euler(links, v, None, arm.g)
+    fr = [arm.fv[j] * v[j] + arm.fc[j] * _sign(v[j], smooth) for j in range(N_JOINTS)]
     rhs = [(f[j] - fr[j]) - b[j] for j in range(N_JOINTS)]
     return D._cholesky_solve(D._mass_matrix_entries(links), rhs)
 
 
-def _integrate(P, q, v, f, h, method, smooth):
+def _integrate(arm: _Arm, q, v, f, h, method, smooth):
     """plant.step's arithmetic on lists of vectors: semi-implicit Euler, or RK4 with its four
     stages as a loop inside the kernel (one copy of the dynamics: a quarter of the code for
     Triton to compile)."""
     n = range(N_JOINTS)
     if method == "euler":
-        a = _acceleration(P, q, v, f, smooth)
+        a = _acceleration(arm, q, v, f, smooth)
         v1 = [v[j] + h * a[j] for j in n]
         return [q[j] + h * v1[j] for j in n], v1
     z = [jnp.zeros_like(q[0])] * N_JOINTS
@@ -108,7 +158,7 @@ def _integrate(P, q, v, f, h, method, smooth):
         lo, hi = jnp.minimum(fi, 1.0), jnp.maximum(fi - 2.0, 0.0)
         ci, bi = 0.5 * (lo + hi), (1.0 + lo - hi) / 6.0
         nq = [v[j] + ci * h * kv[j] for j in n]
-        nv = _acceleration(P, [q[j] + ci * h * kq[j] for j in n], nq, f, smooth)
+        nv = _acceleration(arm, [q[j] + ci * h * kq[j] for j in n], nq, f, smooth)
         return nq, nv, [aq[j] + bi * nq[j] for j in n], [av[j] + bi * nv[j] for j in n]
 
     _, _, aq, av = jax.lax.fori_loop(0, 4, stage, (z, z, z, z))
@@ -164,21 +214,45 @@ def _interpret(interpret):
     return jax.default_backend() != "gpu" if interpret is None else bool(interpret)
 
 
+def _params_from(rows, dtype, friction=True):
+    """An ArmParams from the operands of :func:`_operands` (the XLA reference of the backward
+    pass; the fields the step does not read are zeros)."""
+    z = jnp.zeros(rows[0].shape, dtype)
+    lead = rows[0].shape[:-1]
+    return ArmParams(alpha=rows[0], a=rows[1], d=rows[2], theta_offset=rows[3], gravity=jnp.stack([r[..., 0] for r in rows[4:7]], -1),
+                     mass=rows[7], com=jnp.stack(rows[8:11], -1), inertia=jnp.stack(rows[11:20], -1).reshape(lead + (N_JOINTS, 3, 3)),
+                     friction_viscous=rows[20] if friction else z, friction_coulomb=rows[21] if friction else z,
+                     backlash=z, torque_limit=z, q_min=z, q_max=z)
+
+
+def _constant_params(P, dtype):
+    z = np.zeros(N_JOINTS)
+    return ArmParams(**{k: np.asarray(P.get(k, z)).astype(dtype) for k in ArmParams._fields})
+
+
 @functools.lru_cache(maxsize=64)
 def _step_op(key, h: float, method: str, smooth: float, block: int, interpret: bool):
-    P = {k: np.frombuffer(b, np.float64).reshape(s) for k, s, b in key}
-    params = ArmParams(**P)  # NumPy arrays: a jnp array made here would be a tracer of the first caller's trace
-    fused = _arm_kernel(lambda q, v, f: _integrate(P, q, v, f, h, method, smooth), 3, 2, block, interpret)
+    """The step as a custom_vjp op of (q, v, f[, the N_OPERANDS parameter operands]); ``key``: the
+    compiled-in parameters, or None when they come as operands."""
+    P = _unkey(key) if key is not None else None  # NumPy arrays: a jnp array made here would be a tracer of the first caller's trace
+    if P is None:
+        fn = lambda q, v, f, *rows: _integrate(_Arm.from_operands(rows), q, v, f, h, method, smooth)
+    else:
+        fn = lambda q, v, f: _integrate(_Arm.from_constants(P), q, v, f, h, method, smooth)
+    fused = _arm_kernel(fn, 3 + (N_OPERANDS if P is None else 0), 2, block, interpret)
 
     @jax.custom_vjp
-    def op(q, v, f):
-        return fused(q, v, f)
+    def op(q, v, f, *rows):
+        return fused(q, v, f, *rows)
 
-    def fwd(q, v, f):
-        return op(q, v, f), (q, v, f)
+    def fwd(q, v, f, *rows):
+        return op(q, v, f, *rows), (q, v, f, *rows)
 
     def bwd(res, g):
-        xla = lambda q, v, f: plant.step(jax.tree.map(lambda x: x.astype(q.dtype), params), q, v, f, h, method, 0.0, smooth)
+        def xla(q, v, f, *rows):
+            p = _params_from(rows, q.dtype) if P is None else _constant_params(P, q.dtype)
+            return plant.step(p, q, v, f, h, method, 0.0, smooth)
+
         return jax.vjp(xla, *res)[1](g)
 
     op.defvjp(fwd, bwd)
@@ -187,23 +261,42 @@ def _step_op(key, h: float, method: str, smooth: float, block: int, interpret: b
 
 @functools.lru_cache(maxsize=64)
 def _id_op(key, block: int, interpret: bool):
-    P = {k: np.frombuffer(b, np.float64).reshape(s) for k, s, b in key}
-    params = ArmParams(**P)  # NumPy arrays: a jnp array made here would be a tracer of the first caller's trace
-    fused = _arm_kernel(lambda q, v, a: (D._newton_euler(_links(P, q), v, a, _gravity(P)),), 3, 1, block, interpret)
+    P = _unkey(key) if key is not None else None
+    if P is None:
+        fn = lambda q, v, a, *rows: (_id(_Arm.from_operands(rows), q, v, a),)
+    else:
+        fn = lambda q, v, a: (_id(_Arm.from_constants(P), q, v, a),)
+    fused = _arm_kernel(fn, 3 + (N_OPERANDS_ID if P is None else 0), 1, block, interpret)
 
     @jax.custom_vjp
-    def op(q, v, a):
-        return fused(q, v, a)[0]
+    def op(q, v, a, *rows):
+        return fused(q, v, a, *rows)[0]
 
-    def fwd(q, v, a):
-        return op(q, v, a), (q, v, a)
+    def fwd(q, v, a, *rows):
+        return op(q, v, a, *rows), (q, v, a, *rows)
 
     def bwd(res, g):
-        xla = lambda q, v, a: D.inverse_dynamics(jax.tree.map(lambda x: x.astype(q.dtype), params), q, v, a)
+        def xla(q, v, a, *rows):
+            p = _params_from(rows, q.dtype, friction=False) if P is None else _constant_params(P, q.dtype)
+            return D.inverse_dynamics(p, q, v, a)
+
         return jax.vjp(xla, *res)[1](g)
 
     op.defvjp(fwd, bwd)
     return op
+
+
+def _id(arm: _Arm, q, v, a):
+    return D._newton_euler(_links(arm, q), v, a, arm.g)
+
+
+def _compiled_in(params: ArmParams, fields):
+    """The key of ``fields`` of the parameters when all are concrete (compiled in), else None
+    (they go to the kernel as operands)."""
+    try:
+        return _key(constants(params, fields))
+    except ValueError:
+        return None
 
 
 def _prepare(*xs):
@@ -218,15 +311,19 @@ def _prepare(*xs):
 def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_smooth=0.0, *, block=BLOCK, interpret=None):
     """:func:`marse_jax.plant.step` (same arguments, same result to rounding) as one Pallas kernel.
     ``h``, ``method`` and ``friction_smooth`` must be Python numbers (compiled in), as must the
-    parameters (see the module docstring)."""
+    kinematic parameters; masses, inertias and friction may be traced (see the module docstring)."""
     if method not in plant.METHODS:
         raise ValueError(f"step: method={method!r} is not one of {plant.METHODS}")
-    q, qd, tau, external = _prepare(q, qd, tau, external)
-    op = _step_op(_key(constants(params)), float(h), method, float(friction_smooth), int(block), _interpret(interpret))
-    return op(q, qd, tau - external)
+    key = _compiled_in(params, KINEMATIC + DYNAMIC)
+    dt = jnp.result_type(q, qd, tau)
+    q, qd, tau, external, *rows = _prepare(q, qd, tau, external, *(_operands(params, dt) if key is None else []))
+    op = _step_op(key, float(h), method, float(friction_smooth), int(block), _interpret(interpret))
+    return op(q, qd, tau - external, *rows)
 
 
 def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=None):
     """:func:`marse_jax.dynamics.inverse_dynamics` (tau = M qdd + C qd + G, eq 2) as one Pallas kernel."""
-    q, qd, qdd = _prepare(q, qd, qdd)
-    return _id_op(_key(constants(params)), int(block), _interpret(interpret))(q, qd, qdd)
+    key = _compiled_in(params, KINEMATIC + ("mass", "com", "inertia"))
+    dt = jnp.result_type(q, qd, qdd)
+    q, qd, qdd, *rows = _prepare(q, qd, qdd, *(_operands(params, dt, friction=False) if key is None else []))
+    return _id_op(key, int(block), _interpret(interpret))(q, qd, qdd, *rows)

@@ -68,24 +68,37 @@ def test_equals_the_xla_step(method, smooth):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
     for x, y in zip(pallas_plant.step(p, q[0], v[0], t[0], 1e-3, method), plant.step(p, q[0], v[0], t[0], 1e-3, method)):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
+    # traced parameters (a draw per arm: body mass, friction; the kinematics batched too) go to the kernel as operands
+    ps = jax.vmap(lambda m, s: mj.add_human_arm(mj.etsmarse_params(), m)._replace(friction_viscous=0.3 * s * jnp.ones(7),
+                                                                               friction_coulomb=0.2 * s * jnp.ones(7)))(
+        jnp.linspace(50.0, 110.0, 70), jnp.linspace(0.5, 1.5, 70))
+    drawn = lambda f: jax.jit(jax.vmap(lambda pp, a, b, c, d: f(pp, a, b, c, 1e-3, method, d, smooth)))(ps, q, v, t, e)
+    for x, y in zip(drawn(pallas_plant.step), drawn(plant.step)):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
 
 
 @pytest.mark.parametrize("method", ["euler", "rk4"])
 def test_gradient_matches_finite_differences(method):
     """Reverse mode (the XLA form's VJP in the backward pass) against central differences of the
-    kernel itself, with respect to q, qd, tau and the disturbance."""
+    kernel itself, with respect to q, qd, tau, the disturbance and (traced: kernel operands) the
+    masses and viscous friction; and the inverse dynamics kernel's, w.r.t. q, qd, qdd, masses."""
     p = _params()
     rng = np.random.default_rng(2)
     q, v, t, e = (jnp.asarray(rng.normal(size=7)) for _ in range(4))
     w = jnp.asarray(rng.normal(size=(2, 7)))
-    loss = jax.jit(lambda *a: sum(jnp.dot(w[i], x) for i, x in enumerate(pallas_plant.step(p, a[0], a[1], a[2], 1e-2, method, a[3], 0.05))))
-    assert_grad_matches_fd(loss, (q, v, t, e), (0, 1, 2, 3))
+    loss = jax.jit(lambda *a: sum(jnp.dot(w[i], x) for i, x in enumerate(
+        pallas_plant.step(p._replace(mass=a[4], friction_viscous=a[5]), a[0], a[1], a[2], 1e-2, method, a[3], 0.05))))
+    assert_grad_matches_fd(loss, (q, v, t, e, p.mass, p.friction_viscous), (0, 1, 2, 3, 4, 5))
+    if method == "euler":
+        tau = jax.jit(lambda a, b, c, m: jnp.dot(w[0], pallas_plant.inverse_dynamics(p._replace(mass=m), a, b, c)))
+        assert_grad_matches_fd(tau, (q, v, t, p.mass), (0, 1, 2, 3))
 
 
 def test_rollout_with_pallas_backend_equals_native():
     """A batch of closed loops (boundary-layer sign, smooth friction: Lipschitz, so the two forms must
-    agree to rounding; see tests/test_ffi_plant.py for why not the exact sign); traced parameters
-    and the continuous mode are refused naming the fix."""
+    agree to rounding; see tests/test_ffi_plant.py for why not the exact sign), with the plant's and
+    the model's parameters compiled in and, as for Monte-Carlo draws, traced (one plant per rollout);
+    the continuous mode is refused naming the fix."""
     p = _params()
     ctrl = mj.get_controller("NCFPIDSMC")
     g = mj.paper_gains()
@@ -100,8 +113,11 @@ def test_rollout_with_pallas_backend_equals_native():
     assert float(jnp.max(jnp.abs(a.q))) > 1e-2
     with pytest.raises(ValueError, match="continuous"):
         mj.rollout(p, p, ctrl, g, ref, 0.1, keys[0], cfg=mj.LoopConfig(mode="continuous"), backend="pallas")
-    with pytest.raises(ValueError, match="concrete.*backend='native'"):
-        jax.jit(lambda m: mj.rollout(p._replace(mass=m), p, ctrl, g, ref, 0.05, keys[0], cfg=cfg, backend="pallas"))(p.mass)
+    plants = jax.vmap(lambda m: mj.add_human_arm(mj.etsmarse_params(), m))(jnp.array([55.0, 80.0, 105.0]))
+    drawn = lambda be: jax.jit(jax.vmap(lambda pp, k: mj.rollout(pp, p, ctrl, g, ref, 0.3, k, cfg=cfg, options=opts, backend=be)))(plants, keys)
+    c, d = drawn("native"), drawn("pallas")
+    np.testing.assert_allclose(d.q, c.q, atol=1e-10)
+    assert float(jnp.max(jnp.abs(c.q - a.q))) > 1e-4  # the draws changed the plant
     with pytest.raises(ValueError, match="end in 7"):
         pallas_plant.step(p, jnp.zeros(6), jnp.zeros(6), jnp.zeros(6), 1e-3)
 
@@ -126,6 +142,14 @@ def test_kernels_lower_for_a_gpu():
             finally:
                 pallas_plant._interpret = original
             assert text.count("triton") >= 2, f"{integ}: expected the step and inverse dynamics kernels"
+            drawn = jax.vmap(lambda pp, k: mj.rollout(pp, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="pallas").q[-1])
+            plants = jax.vmap(lambda s: p._replace(mass=p.mass * s))(jnp.linspace(0.8, 1.2, 256, dtype=jnp.float32))
+            pallas_plant._interpret = lambda interpret: False
+            try:
+                text = jax.jit(drawn).trace(plants, keys).lower(lowering_platforms=("cuda",)).as_text()
+            finally:
+                pallas_plant._interpret = original
+            assert text.count("triton") >= 2, f"{integ}, traced parameters: expected the two kernels"
 
 
 @pytest.mark.slow

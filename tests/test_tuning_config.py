@@ -51,6 +51,8 @@ def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_te
         ("[train]\ntune = [\"kp\", \"gain\"]\n", "train.tune"),
         ("[trian]\nsteps = 3\n", "trian"),
         ("[scenario]\nbody_mass = [110.0, 50.0]\n", "scenario.body_mass"),
+        ("[scenario]\nbackend = \"cuda\"\n", "scenario.backend"),
+        ("[scenario]\nbackend = \"pallas\"\nmode = \"continuous\"\n", "scenario.backend"),
     ],
 )
 def test_bad_tuning_config_names_the_key(cfg_text, key):

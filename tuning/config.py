@@ -91,10 +91,10 @@ def validate_tuning(cfg: dict) -> dict:
         _fail("scenario.reference", f"unknown reference {s['reference']!r}", "use 'hand_to_mouth' or 'sine'")
     if s["mode"] not in ("sampled", "continuous"):
         _fail("scenario.mode", f"unknown mode {s['mode']!r}", "use 'sampled' or 'continuous'")
-    if s["backend"] not in ("auto", "native", "ffi"):
-        _fail("scenario.backend", f"unknown backend {s['backend']!r}", "use 'auto', 'native' or 'ffi'")
-    if s["backend"] == "ffi" and s["mode"] != "sampled":
-        _fail("scenario.backend", "'ffi' compiles the sampled-data loop's model", "use mode = 'sampled', or backend 'auto' / 'native'")
+    if s["backend"] not in ("auto", "native", "ffi", "pallas"):
+        _fail("scenario.backend", f"unknown backend {s['backend']!r}", "use 'auto', 'native', 'ffi' or 'pallas'")
+    if s["backend"] in ("ffi", "pallas") and s["mode"] != "sampled":
+        _fail("scenario.backend", f"'{s['backend']}' compiles the sampled-data loop's model", "use mode = 'sampled', or backend 'auto' / 'native'")
     s["duration"] = _number("scenario.duration", s["duration"], lo=0.0, hi=60.0, lo_open=True)
     s["control_rate"] = _number("scenario.control_rate", s["control_rate"], lo=10.0, hi=1e5)
     s["substeps"] = _number("scenario.substeps", s["substeps"], lo=1, hi=100, integer=True)

@@ -42,7 +42,7 @@ class Scenario(NamedTuple):
     weights: tuple  # (ise, effort, chattering, workspace)
     risk_fraction: float
     q0: object = None  # initial joint angles; None: at rest on the reference's first pose
-    backend: str = "native"  # rollout backend: "native" (XLA) or "ffi" (the model compiled from C++, CPU)
+    backend: str = "native"  # rollout backend: "native" (XLA), "ffi" (the model compiled from C++, CPU) or "pallas" (GPU kernels)
 
 
 def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
