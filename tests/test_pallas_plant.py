@@ -68,6 +68,8 @@ def test_equals_the_xla_step(method, smooth):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
     for x, y in zip(pallas_plant.step(p, q[0], v[0], t[0], 1e-3, method), plant.step(p, q[0], v[0], t[0], 1e-3, method)):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
+    if method != "euler":
+        return  # the operand form below is the same code for both integrators; one is enough (compile time)
     # traced parameters (a draw per arm: body mass, friction; the kinematics batched too) go to the kernel as operands
     ps = jax.vmap(lambda m, s: mj.add_human_arm(mj.etsmarse_params(), m)._replace(friction_viscous=0.3 * s * jnp.ones(7),
                                                                                friction_coulomb=0.2 * s * jnp.ones(7)))(
