@@ -47,16 +47,13 @@ KINEMATIC = ("alpha", "a", "d", "theta_offset", "gravity")
 DYNAMIC = ("mass", "com", "inertia", "friction_viscous", "friction_coulomb")
 
 
-def constants(params: ArmParams, fields=ArmParams._fields) -> dict:
-    """``fields`` of the parameters as float64 NumPy arrays (they become literals of the kernel);
-    ValueError if one is traced."""
+def _compiled_in(params: ArmParams, fields):
+    """The key (hashable, for the kernel caches) of ``fields`` of the parameters as float64 when
+    all are concrete -- they are then compiled in -- else None (they go to the kernel as operands)."""
     try:
-        return {k: np.asarray(getattr(params, k), np.float64) for k in fields}
-    except jax.errors.TracerArrayConversionError as e:
-        raise ValueError(f"parameters {fields} are traced; constants() needs concrete values") from e
-
-
-def _key(P: dict) -> tuple:
+        P = {k: np.asarray(getattr(params, k), np.float64) for k in fields}
+    except jax.errors.TracerArrayConversionError:
+        return None
     return tuple((k, P[k].shape, P[k].tobytes()) for k in sorted(P))
 
 
@@ -288,15 +285,6 @@ def _id_op(key, block: int, interpret: bool):
 
 def _id(arm: _Arm, q, v, a):
     return D._newton_euler(_links(arm, q), v, a, arm.g)
-
-
-def _compiled_in(params: ArmParams, fields):
-    """The key of ``fields`` of the parameters when all are concrete (compiled in), else None
-    (they go to the kernel as operands)."""
-    try:
-        return _key(constants(params, fields))
-    except ValueError:
-        return None
 
 
 def _prepare(*xs):

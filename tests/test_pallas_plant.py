@@ -124,7 +124,7 @@ def test_rollout_with_pallas_backend_equals_native():
         pallas_plant.step(p, jnp.zeros(6), jnp.zeros(6), jnp.zeros(6), 1e-3)
 
 
-def test_kernels_lower_for_a_gpu():
+def test_kernels_lower_for_a_gpu(monkeypatch):
     """Every op of the kernels has a Triton lowering: lowering the float32 closed loop (both
     integrators, exact and smooth friction) for CUDA succeeds without a GPU, with x64 off as on
     the GPU (x64 on hid a Triton lowering failure of a select on the loop index, once)."""
@@ -137,20 +137,12 @@ def test_kernels_lower_for_a_gpu():
             cfg = mj.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5, integrator=integ, friction_smooth=smooth)
             opts = mj.ControlOptions(memory_s=0.1, gl_block=16)
             step = lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="pallas").q[-1]
-            original = pallas_plant._interpret
-            pallas_plant._interpret = lambda interpret: False  # the Triton kernels, as on a GPU
-            try:
-                text = jax.jit(jax.vmap(step)).trace(keys).lower(lowering_platforms=("cuda",)).as_text()
-            finally:
-                pallas_plant._interpret = original
+            monkeypatch.setattr(pallas_plant, "_interpret", lambda interpret: False)  # the Triton kernels, as on a GPU
+            text = jax.jit(jax.vmap(step)).trace(keys).lower(lowering_platforms=("cuda",)).as_text()
             assert text.count("triton") >= 2, f"{integ}: expected the step and inverse dynamics kernels"
             drawn = jax.vmap(lambda pp, k: mj.rollout(pp, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="pallas").q[-1])
             plants = jax.vmap(lambda s: p._replace(mass=p.mass * s))(jnp.linspace(0.8, 1.2, 256, dtype=jnp.float32))
-            pallas_plant._interpret = lambda interpret: False
-            try:
-                text = jax.jit(drawn).trace(plants, keys).lower(lowering_platforms=("cuda",)).as_text()
-            finally:
-                pallas_plant._interpret = original
+            text = jax.jit(drawn).trace(plants, keys).lower(lowering_platforms=("cuda",)).as_text()
             assert text.count("triton") >= 2, f"{integ}, traced parameters: expected the two kernels"
 
 
