@@ -250,10 +250,11 @@ def main(argv=None):
         args.skip.append("ours-ffi")  # the ffi plant is a CPU kernel
     if not gpu and "ours-pallas" not in args.skip:
         args.skip.append("ours-pallas")  # off a GPU Pallas runs in its interpreter: correct, not a benchmark
-    # (name, key of its rate in a row, has a compile time)
-    columns = [(n, k, c) for n, k, c in (("ours", "ours", True), ("ours-mjx", "ours_mjx", True), ("ours-ffi", "ours_ffi", True),
-                                          ("ours-pallas", "ours_pallas", True), ("mjx-pd", "mjx_pd", True), ("mujoco-c", "mujoco_c", False))
-               if (n if n != "mjx-pd" else "mjx") not in args.skip and (n if n != "mujoco-c" else "mujoco") not in args.skip]
+    # (printed name, --skip name, key of its rate in a row, has a compile time)
+    columns = [(n, k, c) for n, sk, k, c in (("ours", "ours", "ours", True), ("ours-mjx", "ours-mjx", "ours_mjx", True),
+                                             ("ours-ffi", "ours-ffi", "ours_ffi", True), ("ours-pallas", "ours-pallas", "ours_pallas", True),
+                                             ("mjx-pd", "mjx", "mjx_pd", True), ("mujoco-c", "mujoco", "mujoco_c", False))
+               if sk not in args.skip]
     ratios = [(a, b) for a in ("ours", "ours_ffi", "ours_pallas") for b in ("mjx_pd", "mujoco_c")
               if any(k == a for _, k, _ in columns) and any(k == b for _, k, _ in columns)]
     short = {"ours": "ours", "ours_ffi": "ffi", "ours_pallas": "pallas", "mjx_pd": "mjx", "mujoco_c": "C"}
