@@ -32,7 +32,7 @@ from .controllers import ControlOptions, Controller, Gains, LawContext
 from .params import N_JOINTS, ArmParams
 
 MODES = ("continuous", "sampled")
-BACKENDS = ("native", "mjx", "ffi", "pallas")
+BACKENDS = ("native", "mjx", "ffi", "pallas", "fused")
 
 
 class Trajectory(NamedTuple):
@@ -156,6 +156,11 @@ def rollout(
     kernels); concrete parameters are compiled in, traced ones (parameter draws) are kernel operands.
     Off a GPU it runs in Pallas' interpreter (for tests only: slow).
 
+    ``backend="fused"`` (GPU; sampled mode; the fractional controllers with ``options.gl_block`` > 0):
+    the whole control period -- backlash, GL sums, law, inverse dynamics, saturation, update and the
+    plant substeps -- as one Pallas kernel per period (:mod:`marse_jax.pallas_loop`); only the GL
+    blocks' FFT flush stays in XLA. Gradients are the native loop's. Interpreter off a GPU.
+
     ``disturbance_scale`` (traced, default 1) multiplies ``cfg.disturbance_sigma``: a per-rollout
     disturbance level for Monte-Carlo draws."""
     with jax.default_matmul_precision("highest"):  # float32 products in float32, not TF32, on a GPU (fractional._einsum)
@@ -168,6 +173,10 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     cfg.validate()
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")
+    if backend == "fused":
+        from .pallas_loop import check
+
+        check(controller, cfg, options, mjx_model)
     if backend in ("ffi", "pallas") and cfg.mode != "sampled":
         raise ValueError(f"backend={backend!r} steps the plant of the sampled-data loop; the continuous mode's implicit "
                          "step needs M and the bias forces: use backend='native' there")
@@ -350,6 +359,22 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
     dt = q.dtype
     tk = k.astype(dt) * T
     r, rd, rdd = reference(tk)
+    E = _disturbance(noise, k, cfg, dt, dscale)
+    if backend == "fused":
+        from .pallas_loop import control_period as period
+    else:
+        period = _control_period
+    q1, v1, y, st1, u, s = period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model, backend)
+    return (q1, v1, y, st1), (tk, q, v, r, r - q, u, s)
+
+
+def _control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model=None, backend="native"):
+    """One control period of the sampled-data loop: the encoder reading behind the backlash, the law
+    at the measured error, saturation, the controller's update, and ``cfg.substeps`` plant steps with
+    the torque held. Returns (q', qd', the encoder reading, the controller state, u, s). One Pallas
+    kernel does all of it for ``backend="fused"`` (:func:`marse_jax.pallas_loop.control_period`,
+    whose reverse mode is this function's)."""
+    T = cfg.h
     y = plant.backlash(y, q, plant_params.backlash)  # the encoder reading
     ctx = _context(nominal, y, v, r, rd, rdd)
     law, s = controller.law(st, gains, ctx, options, T)
@@ -362,7 +387,6 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
         model_id = dynamics.inverse_dynamics
     u = plant.saturate(law.at(ctx.e, ctx.ed, lambda a: model_id(nominal, y, v, a)), plant_params.torque_limit)
     st1 = controller.update(st, gains, ctx.e, T, options)
-    E = _disturbance(noise, k, cfg, dt, dscale)
     hp = T / cfg.substeps
 
     def sub(c, _):
@@ -380,4 +404,4 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
         return plant_step(plant_params, *c, u, hp, method=cfg.integrator, external=E, friction_smooth=cfg.friction_smooth), None
 
     (q1, v1), _ = jax.lax.scan(sub, (q, v), None, length=cfg.substeps)
-    return (q1, v1, y, st1), (tk, q, v, r, r - q, u, s)
+    return q1, v1, y, st1, u, s
