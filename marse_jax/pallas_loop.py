@@ -41,6 +41,7 @@ from .pallas_plant import DYNAMIC, KINEMATIC, _Arm, _compiled_in, _integrate, _i
 from .params import N_JOINTS
 
 BLOCK = 128  # arms per program
+NUM_WARPS = 4  # Triton warps per program (benchmarks/fused.py --sweep tries others)
 COL = 8  # a 7-vector of a packed operand takes 8 columns
 # Which parts of the law each controller has: (FPID, NFSMC) -- controllers._fractional_controller.
 FUSABLE = {"NCFPIDSMC": (True, True), "NFSMC": (False, True), "FPID": (True, False)}
@@ -260,8 +261,9 @@ def _pack(rows):
 
 
 def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model=None,
-                   backend="fused", *, block=BLOCK, interpret=None, num_warps=4):
-    """``loop._control_period`` (same arguments, same results to rounding) as one Pallas kernel."""
+                   backend="fused", *, block=None, interpret=None, num_warps=None):
+    """``loop._control_period`` (same arguments, same results to rounding) as one Pallas kernel;
+    ``block`` arms per program (default BLOCK), ``num_warps`` (default NUM_WARPS)."""
     check(controller, cfg, options, mjx_model)
     fpid, nfsmc = FUSABLE[controller.name]
     b = int(options.gl_block)
@@ -269,7 +271,7 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
                    T=float(cfg.h), substeps=int(cfg.substeps), method=cfg.integrator, smooth=float(cfg.friction_smooth))
     pk = _compiled_in(plant_params, PLANT_FIELDS)
     nk = _compiled_in(nominal, NOMINAL_FIELDS)
-    op = _op(tuple(sorted(statics.items())), pk, nk, b, int(block), _interpret(interpret), int(num_warps))
+    op = _op(tuple(sorted(statics.items())), pk, nk, b, int(block or BLOCK), _interpret(interpret), int(num_warps or NUM_WARPS))
 
     @jax.custom_vjp
     def fused(plant_params, nominal, gains, st, q, v, y, r, rd, rdd, E):

@@ -1,0 +1,45 @@
+"""The fused control-period kernel (marse_jax.pallas_loop) at several programs shapes, on a GPU:
+
+    python benchmarks/fused_sweep.py [--batch 262144] [--integrator euler] [--configs 128x4 64x2 ...]
+
+Each config is ARMSxWARPS: arms per program (pallas_loop.BLOCK) and Triton warps per program
+(pallas_loop.NUM_WARPS). Prints closed-loop arm-steps/s of benchmarks/suite.py's rollout (NCFPIDSMC,
+float32, GL blocks of 64) and compile time, each against the first config, in one process."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks.suite import ours  # noqa: E402
+from tuning.config import atomic_write  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--batch", type=int, default=262144)
+    ap.add_argument("--steps", type=int, default=256)
+    ap.add_argument("--integrator", default="euler", choices=["euler", "rk4"])
+    ap.add_argument("--configs", nargs="+", default=["128x4", "128x8", "64x2", "64x4", "256x8"])
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    import jax.numpy as jnp
+
+    from marse_jax import pallas_loop
+
+    rows, base = [], None
+    for c in args.configs:
+        pallas_loop.BLOCK, pallas_loop.NUM_WARPS = (int(x) for x in c.split("x"))
+        comp, rate, _ = ours(args.batch, args.steps, jnp.float32, 3, backend="fused", integrator=args.integrator, gl_block=64)
+        base = base or rate
+        rows.append({"config": c, "steps_per_s": rate, "compile_s": comp, "ratio_to_first": rate / base})
+        print(f"{c:>7}: {rate:.3g} arm-steps/s ({rate / base:.2f}x the first), compile {comp:.1f} s", flush=True)
+    if args.json:
+        atomic_write(args.json, json.dumps({"batch": args.batch, "integrator": args.integrator, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
