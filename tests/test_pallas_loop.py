@@ -1,0 +1,129 @@
+"""The fused control period (marse_jax.pallas_loop: backlash, GL block sums, law, nominal inverse
+dynamics, saturation, update and plant substeps as one Pallas kernel) against the native loop,
+whose dynamics are held to MuJoCo and whose GL sums to closed forms elsewhere. Off a GPU the kernel
+runs in Pallas' interpreter; that it lowers for CUDA (Triton) is checked without a GPU. Timings:
+benchmarks/suite.py (ours-fused) and fused_sweep.py on a GPU."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import marse_jax as mj
+from marse_jax import pallas_loop
+from marse_jax.references import hand_to_mouth
+
+
+def _plant():
+    p = mj.add_human_arm(mj.etsmarse_params(), 75.0)
+    return p._replace(friction_viscous=p.friction_viscous + 0.3, friction_coulomb=p.friction_coulomb + 0.2,
+                      backlash=jnp.full(7, 0.002), torque_limit=jnp.full(7, 12.0))
+
+
+GAINS = dict(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+# every branch of the kernel: the three controllers, both integrators, one and two substeps, the three
+# switching functions, eq 8's two readings, a separate surface order, nominal friction off, a shared
+# and a per-joint disturbance, exact and smooth plant friction
+CASES = [
+    ("NCFPIDSMC", dict(integrator="rk4", substeps=2), dict(sign="exact")),
+    ("NFSMC", dict(integrator="euler", substeps=1, disturbance_shared=False, friction_smooth=0.01),
+     dict(sign="tanh", eq8="derivative", share_mu=False, model_friction=False)),
+    ("FPID", dict(integrator="rk4", substeps=1), dict(sign="sat")),
+]
+
+
+@pytest.mark.parametrize("name,loop,opt", CASES, ids=[c[0] for c in CASES])
+def test_fused_rollout_equals_native(name, loop, opt):
+    """Five closed loops of 0.1 s (a batch that is no multiple of the kernel's 128 arms), GL blocks of
+    8 over a 30-sample memory, saturation and backlash active: q, qd, u and s equal the native loop's
+    to rounding, and so do the divergence flags."""
+    p = _plant()
+    ctrl, ref = mj.get_controller(name), hand_to_mouth()
+    g = mj.make_gains(**GAINS, mu_s=0.7)
+    cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, **loop)
+    opts = mj.ControlOptions(memory_s=0.03, gl_block=8, **opt)
+    keys = jax.random.split(jax.random.key(1), 5)
+    run = lambda be: jax.jit(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.1, k, cfg=cfg, options=opts, backend=be)))(keys)
+    a, b = run("native"), run("fused")
+    for f, tol in (("q", 1e-11), ("qd", 1e-9), ("u", 1e-9), ("s", 1e-9)):
+        np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=tol, err_msg=f)
+    np.testing.assert_array_equal(b.diverged, a.diverged)
+    assert float(jnp.max(jnp.abs(a.u))) >= 12.0 - 1e-9 or name == "FPID"  # the saturation acted
+    assert float(jnp.max(jnp.abs(a.q))) > 1e-2
+
+
+def test_fused_with_traced_parameters_gains_and_orders():
+    """As in a Monte-Carlo run or a tuning batch: the plant and the nominal model drawn per rollout
+    (kernel operands, not constants), and gains -- the fractional order too, so the GL weights -- one
+    set per rollout; equal to the native loop."""
+    base = _plant()
+    ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
+    cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, integrator="euler", substeps=1, friction_smooth=0.01)
+    opts = mj.ControlOptions(memory_s=0.03, gl_block=8, sign="tanh")
+    keys = jax.random.split(jax.random.key(2), 3)
+    scale, mus = jnp.array([0.8, 1.0, 1.3]), jnp.array([0.4, 0.5, 0.7])
+
+    def one(s, mu, k, be):
+        pp = base._replace(mass=base.mass * s, friction_viscous=base.friction_viscous * s)
+        nom = base._replace(mass=base.mass * (2.0 - s))
+        g = mj.make_gains(**{**GAINS, "mu": mu})
+        return mj.rollout(pp, nom, ctrl, g, ref, 0.064, k, cfg=cfg, options=opts, backend=be)
+
+    a, b = (jax.jit(jax.vmap(lambda s, m, k, be=be: one(s, m, k, be)))(scale, mus, keys) for be in ("native", "fused"))
+    np.testing.assert_allclose(b.q, a.q, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-9)
+    assert float(jnp.max(jnp.abs(a.q[0] - a.q[2]))) > 1e-4  # the draws changed the loop
+
+
+@pytest.mark.slow
+def test_fused_gradient_equals_native():
+    """A gradient through the fused loop (its backward pass is the native one's) equals the native
+    gradient (~60 s to compile both: marked slow)."""
+    base = _plant()
+    ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
+    cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, integrator="euler", substeps=1, friction_smooth=0.01)
+    opts = mj.ControlOptions(memory_s=0.03, gl_block=8, sign="tanh")
+    keys = jax.random.split(jax.random.key(2), 3)
+
+    def loss(kp, be):
+        g = mj.make_gains(**{**GAINS, "kp": kp})
+        tr = jax.vmap(lambda k: mj.rollout(base, base, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend=be))(keys)
+        return jnp.mean(tr.e ** 2)
+
+    kp = jnp.full(7, 20.0)
+    (va, ga), (vb, gb) = (jax.jit(jax.value_and_grad(lambda k, be=be: loss(k, be)))(kp) for be in ("native", "fused"))
+    np.testing.assert_allclose(vb, va, rtol=1e-12)
+    np.testing.assert_allclose(gb, ga, rtol=1e-8, atol=1e-16)
+    assert float(jnp.max(jnp.abs(ga))) > 0
+
+
+def test_fused_kernel_lowers_for_a_gpu(monkeypatch):
+    """The float32 loop lowers for CUDA without a GPU, x64 off as there, with the parameters compiled
+    in and drawn: ONE Triton kernel per control period, its block buffer updated in place (aliased)."""
+    monkeypatch.setattr(pallas_loop, "_interpret", lambda interpret: False)
+    with jax.enable_x64(False):
+        p = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _plant())
+        g = mj.make_gains(dtype=jnp.float32, **GAINS)
+        ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
+        cfg = mj.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5, integrator="rk4")
+        opts = mj.ControlOptions(memory_s=0.1, gl_block=16)
+        keys = jax.random.split(jax.random.key(0), 256)
+        masses = jnp.linspace(0.8, 1.2, 256, dtype=jnp.float32)
+        fixed = jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="fused").q[-1])
+        drawn = jax.vmap(lambda m, k: mj.rollout(p._replace(mass=p.mass * m), p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts,
+                                                  backend="fused").q[-1])
+        for f, args in ((fixed, (keys,)), (drawn, (masses, keys))):
+            text = jax.jit(f).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+            calls = [line for line in text.splitlines() if "xla.gpu.triton" in line]
+            assert len(calls) == 1, f"expected one kernel, found {len(calls)}"
+            assert "output_operand_aliases" in calls[0]
+
+
+def test_fused_refuses_what_it_cannot_run():
+    p, g, ref, k = _plant(), mj.paper_gains(), hand_to_mouth(), jax.random.key(0)
+    ok = dict(cfg=mj.LoopConfig(mode="sampled"), options=mj.ControlOptions(gl_block=8))
+    for ctrl, kw, match in (("PID", {}, "fractional controllers"),
+                            ("NCFPIDSMC", dict(options=mj.ControlOptions(gl_block=0)), "gl_block"),
+                            ("NCFPIDSMC", dict(options=mj.ControlOptions(gl_block=8, fractional="caputo")), "fractional='gl'"),
+                            ("NCFPIDSMC", dict(cfg=mj.LoopConfig(mode="continuous")), "sampled")):
+        with pytest.raises(ValueError, match=match):
+            mj.rollout(p, p, mj.get_controller(ctrl), g, ref, 0.01, k, **{**ok, **kw}, backend="fused")
