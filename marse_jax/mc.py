@@ -280,9 +280,10 @@ def _parse(argv):
     ap.add_argument("--seeds", type=int, default=256, help="number of draws")
     ap.add_argument("--duration", type=float, default=2.0, help="s per rollout")
     ap.add_argument("--mode", default="sampled", choices=["sampled", "continuous"])
-    ap.add_argument("--backend", default="native", choices=["native", "mjx", "ffi", "pallas"],
+    ap.add_argument("--backend", default="native", choices=["native", "mjx", "ffi", "pallas", "fused"],
                     help="plant dynamics: native (our jnp code), mjx (MuJoCo MJX), ffi (our model in C++, CPU, sampled mode), "
-                         "pallas (our model as single Pallas kernels, GPU, sampled mode)")
+                         "pallas (our model as single Pallas kernels, GPU, sampled mode), fused (the whole control period as one "
+                         "Pallas kernel: GPU, sampled mode, fractional controllers, --gl-block > 0)")
     ap.add_argument("--reference", default="hand_to_mouth", choices=["hand_to_mouth", "sine"])
     ap.add_argument("--control-rate", type=float, default=1000.0)
     ap.add_argument("--substeps", type=int, default=2)
@@ -324,7 +325,9 @@ def _check(args):
         bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
     if args.gl_block < 0:
         bad("gl-block", f"{args.gl_block}", "give 0 (per-step GL sums) or a block of >= 1 steps")
-    if args.backend in ("ffi", "pallas") and args.mode != "sampled":
+    if args.backend == "fused" and args.gl_block < 1:
+        bad("gl-block", f"{args.gl_block} with --backend fused", "the fused kernel reads the GL sums in blocks: give --gl-block >= 1 (e.g. 64)")
+    if args.backend in ("ffi", "pallas", "fused") and args.mode != "sampled":
         bad("backend", f"{args.backend} steps the sampled-data loop's plant", "use --mode sampled, or --backend native for the continuous mode")
 
 
@@ -365,6 +368,14 @@ def main(argv=None):
                   duration=args.duration,
                   cfg=LoopConfig(mode=args.mode, h=1.0 / args.control_rate, substeps=args.substeps, disturbance_sigma=1.0),
                   options=ControlOptions(memory_s=args.memory, gl_block=args.gl_block), robot=robot, nominal_mass=args.nominal_mass, backend=args.backend)
+    if args.backend == "fused":
+        from .pallas_loop import check
+
+        try:
+            check(setup.controller, setup.cfg, setup.options)
+        except ValueError as exc:
+            print(f"marse-mc: --backend fused: {exc}", file=sys.stderr)
+            raise SystemExit(2)
     ranges = {"body_mass": args.body_mass, "friction_scale": args.friction_scale, "sigma": args.sigma, "model_error": args.model_error}
     if not args.quiet:
         print(f"marse-mc: {setup.controller.name} ({args.gains}), {args.seeds} draws x {args.duration:g} s, {args.mode} mode, "
