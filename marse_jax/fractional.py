@@ -209,14 +209,16 @@ class GLBlocks(NamedTuple):
     block is filled, so it is computed once per block for all b positions (``far``): block p
     back (p = 1..P) contributes the linear convolution of its b samples with the weight segment
     of lags (p-1) b + 1 .. (p+1) b - 1, which an FFT of size 2b gives without wrap-around at the
-    b outputs needed. The spectra of the last P blocks are kept (``fdl``), so one forward FFT per
-    component and one inverse FFT per component and order are done per block, plus P (b+1)
+    b outputs needed. The spectra of the last P blocks are kept (``fdl``, a ring buffer: block j's
+    spectrum in slot j mod P, so a flush writes one slot instead of shifting the delay line, and the
+    weight spectra -- shared by the batch -- are the ones put in the slots' order), so one forward FFT
+    per component and one inverse FFT per component and order are done per block, plus P (b+1)
     complex products per component and order: O(L + b log b) per block instead of O(b L).
     Exact up to rounding (FFT error ~ eps log b).
     """
 
     rbuf: jax.Array  # S + (b,): this block's samples, newest-first: rbuf[..., b-1-i] holds position i
-    fdl: jax.Array  # S + (P, b+1) complex: rfft (size 2b) of the P blocks before this one, newest first
+    fdl: jax.Array  # S + (P, b+1) complex: rfft (size 2b) of the P blocks before this one, block j in slot j mod P
     far: jax.Array  # S + (n, b): the far part of each order's sum at each position of this block
     count: jax.Array  # () int32: samples pushed so far
     spec: jax.Array  # S' + (n, P, b+1) complex, constant: rfft of each order's weight segments
@@ -277,9 +279,13 @@ def gl_block_flush(state: GLBlocks) -> GLBlocks:
     """Close a full block: its spectrum enters the delay line and the far parts of the next
     block are computed. Call when ``count`` is a multiple of b."""
     b = state.rbuf.shape[-1]
+    P = state.fdl.shape[-2]
+    j = state.count // b - 1  # the block just filled
     X = jnp.fft.rfft(jnp.flip(state.rbuf, -1), n=2 * b, axis=-1)  # S + (b+1,)
-    fdl = jnp.concatenate([X[..., None, :], state.fdl[..., :-1, :]], axis=-2)
-    Y = _einsum("...npf,...pf->...nf", state.spec, fdl)
+    fdl = jax.lax.dynamic_update_index_in_dim(state.fdl, X, j % P, axis=-2)
+    # slot s holds block j' = j - ((j - s) mod P): p = j - j' + 1 blocks back, weight segment (j - s) mod P
+    spec = jnp.take(state.spec, (j - jnp.arange(P)) % P, axis=-2)
+    Y = _einsum("...npf,...pf->...nf", spec, fdl)
     far = jnp.fft.irfft(Y, n=2 * b, axis=-1)[..., b - 1 : 2 * b - 1].astype(state.far.dtype)
     return state._replace(fdl=fdl, far=far)
 
