@@ -21,17 +21,17 @@ def _plant():
 
 GAINS = dict(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
 # every branch of the kernel: the three controllers, both integrators, one and two substeps, the three
-# switching functions, eq 8's two readings, a separate surface order, nominal friction off, a shared
+# switching functions (sat: in the traced-parameter test), eq 8's two readings, a separate surface order, nominal friction off, a shared
 # and a per-joint disturbance, exact and smooth plant friction
 CASES = [
     ("NCFPIDSMC", dict(integrator="rk4", substeps=2), dict(sign="exact")),
     ("NFSMC", dict(integrator="euler", substeps=1, disturbance_shared=False, friction_smooth=0.01),
      dict(sign="tanh", eq8="derivative", share_mu=False, model_friction=False)),
-    ("FPID", dict(integrator="rk4", substeps=1), dict(sign="sat")),
+    pytest.param("FPID", dict(integrator="rk4", substeps=1), {}, marks=pytest.mark.slow),  # (the smallest branch: slow)
 ]
 
 
-@pytest.mark.parametrize("name,loop,opt", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("name,loop,opt", CASES, ids=["NCFPIDSMC", "NFSMC", "FPID"])
 def test_fused_rollout_equals_native(name, loop, opt):
     """Five closed loops of 0.1 s (a batch that is no multiple of the kernel's 128 arms), GL blocks of
     8 over a 30-sample memory, saturation and backlash active: q, qd, u and s equal the native loop's
@@ -58,7 +58,7 @@ def test_fused_with_traced_parameters_gains_and_orders():
     base = _plant()
     ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
     cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, integrator="euler", substeps=1, friction_smooth=0.01)
-    opts = mj.ControlOptions(memory_s=0.03, gl_block=8, sign="tanh")
+    opts = mj.ControlOptions(memory_s=0.03, gl_block=8, sign="sat")
     keys = jax.random.split(jax.random.key(2), 3)
     scale, mus = jnp.array([0.8, 1.0, 1.3]), jnp.array([0.4, 0.5, 0.7])
 
