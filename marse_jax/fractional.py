@@ -285,7 +285,9 @@ def gl_block_flush(state: GLBlocks) -> GLBlocks:
     fdl = jax.lax.dynamic_update_index_in_dim(state.fdl, X, j % P, axis=-2)
     # slot s holds block j' = j - ((j - s) mod P): p = j - j' + 1 blocks back, weight segment (j - s) mod P
     spec = jnp.take(state.spec, (j - jnp.arange(P)) % P, axis=-2)
-    Y = _einsum("...npf,...pf->...nf", spec, fdl)
+    # multiply-and-sum, not a dot: a dot over p wants fdl laid out (S, f, p) and XLA transposes the
+    # whole delay line each flush to get it (benchmarks/kernels.py); the sum reads it once
+    Y = jnp.sum(spec * fdl[..., None, :, :], axis=-2)
     far = jnp.fft.irfft(Y, n=2 * b, axis=-1)[..., b - 1 : 2 * b - 1].astype(state.far.dtype)
     return state._replace(fdl=fdl, far=far)
 
