@@ -41,7 +41,11 @@ from .pallas_plant import DYNAMIC, KINEMATIC, _Arm, _compiled_in, _integrate, _i
 from .params import N_JOINTS
 
 BLOCK = 128  # arms per program
-NUM_WARPS = 4  # Triton warps per program (benchmarks/fused.py --sweep tries others)
+NUM_WARPS = 4  # Triton warps per program (benchmarks/fused_sweep.py tries others)
+# How the kernel forms the block's direct GL products: "tile" -- per joint one (arms, b) tile of the
+# block's samples and four reductions (the form timed on an H100); "loop" -- a loop over the block's
+# filled slots with 28 running sums (fewer registers per thread; not timed yet)
+NEAR = "tile"
 COL = 8  # a 7-vector of a packed operand takes 8 columns
 # Which parts of the law each controller has: (FPID, NFSMC) -- controllers._fractional_controller.
 FUSABLE = {"NCFPIDSMC": (True, True), "NFSMC": (False, True), "FPID": (True, False)}
@@ -156,14 +160,25 @@ def _kernel_fn(statics, plant_key, nominal_key, b, names):
         x["coef"] = [[col("coef", m, j) for j in range(N_JOINTS)] for m in range(len(COEFS))]
         rb, far, near = ins[idx["rbuf"]], ins[idx["far"]], ins[idx["near"]]
         # fractional.gl_block_past: far[j, o, i] + sum_m near[j, o, i + m] rbuf[j, m]
-        past = []
-        for j in range(N_JOINTS):
-            tile = rb[:, j * b:(j + 1) * b]  # (block, b): this block's samples of joint j
-            row = []
-            for o in range(4):
-                w = near[:, pl.ds((j * 4 + o) * 2 * b + i, b)]  # (1 or block, b)
-                row.append(far[:, (j * 4 + o) * b + i] + jnp.sum(tile * w, axis=1))
-            past.append(row)
+        if statics["near"] == "tile":  # per joint one (block, b) tile of the block's samples, 4 reductions
+            past = []
+            for j in range(N_JOINTS):
+                tile = rb[:, j * b:(j + 1) * b]  # (block, b): this block's samples of joint j
+                row = []
+                for o in range(4):
+                    w = near[:, pl.ds((j * 4 + o) * 2 * b + i, b)]  # (1 or block, b)
+                    row.append(far[:, (j * 4 + o) * b + i] + jnp.sum(tile * w, axis=1))
+                past.append(row)
+        else:  # "loop": over the block's filled slots m = b - i .. b - 1 (lags >= 1), 28 accumulators
+            def acc(m, sums):
+                out = []
+                for j in range(N_JOINTS):
+                    xm = rb[:, j * b + m]
+                    out += [sums[j * 4 + o] + near[:, (j * 4 + o) * 2 * b + i + m] * xm for o in range(4)]
+                return out
+
+            flat = jax.lax.fori_loop(b - i, b, acc, [far[:, (j * 4 + o) * b + i] for j in range(N_JOINTS) for o in range(4)])
+            past = [flat[4 * j:4 * j + 4] for j in range(N_JOINTS)]
         x["past"] = past
         if P is not None:
             plant = _Arm.from_constants(P)
@@ -267,7 +282,7 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
     check(controller, cfg, options, mjx_model)
     fpid, nfsmc = FUSABLE[controller.name]
     b = int(options.gl_block)
-    statics = dict(fpid=fpid, nfsmc=nfsmc, switch=options.sign, phi=float(options.phi), model_friction=bool(options.model_friction),
+    statics = dict(near=NEAR, fpid=fpid, nfsmc=nfsmc, switch=options.sign, phi=float(options.phi), model_friction=bool(options.model_friction),
                    T=float(cfg.h), substeps=int(cfg.substeps), method=cfg.integrator, smooth=float(cfg.friction_smooth))
     pk = _compiled_in(plant_params, PLANT_FIELDS)
     nk = _compiled_in(nominal, NOMINAL_FIELDS)

@@ -32,7 +32,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("name,loop,opt", CASES, ids=["NCFPIDSMC", "NFSMC", "FPID"])
-def test_fused_rollout_equals_native(name, loop, opt):
+def test_fused_rollout_equals_native(name, loop, opt, monkeypatch):
     """Five closed loops of 0.1 s (a batch that is no multiple of the kernel's 128 arms), GL blocks of
     8 over a 30-sample memory, saturation and backlash active: q, qd, u and s equal the native loop's
     to rounding, and so do the divergence flags."""
@@ -43,10 +43,14 @@ def test_fused_rollout_equals_native(name, loop, opt):
     opts = mj.ControlOptions(memory_s=0.03, gl_block=8, **opt)
     keys = jax.random.split(jax.random.key(1), 5)
     run = lambda be: jax.jit(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.1, k, cfg=cfg, options=opts, backend=be)))(keys)
-    a, b = run("native"), run("fused")
-    for f, tol in (("q", 1e-11), ("qd", 1e-9), ("u", 1e-9), ("s", 1e-9)):
-        np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=tol, err_msg=f)
-    np.testing.assert_array_equal(b.diverged, a.diverged)
+    a = run("native")
+    # the two forms of the block's direct products (pallas_loop.NEAR): the loop form in one case
+    for near in ("tile", "loop") if name == "NCFPIDSMC" else ("tile",):
+        monkeypatch.setattr(pallas_loop, "NEAR", near)
+        b = run("fused")
+        for f, tol in (("q", 1e-11), ("qd", 1e-9), ("u", 1e-9), ("s", 1e-9)):
+            np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=tol, err_msg=f"{f} ({near})")
+        np.testing.assert_array_equal(b.diverged, a.diverged)
     assert float(jnp.max(jnp.abs(a.u))) >= 12.0 - 1e-9 or name == "FPID"  # the saturation acted
     assert float(jnp.max(jnp.abs(a.q))) > 1e-2
 
@@ -111,7 +115,8 @@ def test_fused_kernel_lowers_for_a_gpu(monkeypatch):
         fixed = jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="fused").q[-1])
         drawn = jax.vmap(lambda m, k: mj.rollout(p._replace(mass=p.mass * m), p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts,
                                                   backend="fused").q[-1])
-        for f, args in ((fixed, (keys,)), (drawn, (masses, keys))):
+        for near, f, args in (("tile", fixed, (keys,)), ("tile", drawn, (masses, keys)), ("loop", fixed, (keys,))):
+            monkeypatch.setattr(pallas_loop, "NEAR", near)
             text = jax.jit(f).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
             calls = [line for line in text.splitlines() if "xla.gpu.triton" in line]
             assert len(calls) == 1, f"expected one kernel, found {len(calls)}"
