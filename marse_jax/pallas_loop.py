@@ -37,7 +37,7 @@ import numpy as np
 from . import dynamics as D
 from .controllers import ControlOptions, Controller
 from .fractional import GLBlocks
-from .pallas_plant import DYNAMIC, KINEMATIC, _Arm, _compiled_in, _integrate, _interpret, _operands, _sign, _unkey
+from .pallas_plant import DYNAMIC, KINEMATIC, _Arm, _compiled_in, _integrate, _interpret, _links, _operands, _sign, _unkey
 from .params import N_JOINTS
 
 BLOCK = 128  # arms per program
@@ -106,7 +106,7 @@ def _period(x, plant: _Arm, nom: _Arm, consts, opt):
         u = [u[j] + c["K"][j] * e[j] for j in J]
     if opt["nfsmc"]:
         a = [rdd[j] + c["c"][j] * past[j][2] + c["lam"][j] * e[j] * e[j] * sgn_e[j] + c["chead2"][j] * e[j] for j in J]
-        tau = D._newton_euler(_links_of(nom, y), v, a, nom.g)
+        tau = D._newton_euler(_links(nom, y), v, a, nom.g)
         u = [u[j] + tau[j] for j in J]
     if lim is not None:
         u = [jnp.clip(u[j], -lim[j], lim[j]) for j in J]
@@ -116,12 +116,6 @@ def _period(x, plant: _Arm, nom: _Arm, consts, opt):
     step = lambda qv: _integrate(plant, qv[0], qv[1], f, hp, opt["method"], opt["smooth"])
     q1, v1 = step((q, v)) if n == 1 else jax.lax.fori_loop(0, n, lambda _, qv: step(qv), (q, v))
     return (q1, v1, y, integ1, u, s), e
-
-
-def _links_of(arm, q):
-    from .pallas_plant import _links
-
-    return _links(arm, q)
 
 
 # the kernel's operands, in order, with their widths per arm (b: the GL block); the first seven are
@@ -256,9 +250,8 @@ def _op(statics_items, plant_key, nominal_key, b: int, block: int, interpret: bo
 # ---- the control period ----------------------------------------------------------------------------------
 
 
-def _coefs(controller, gains, st, options):
+def _coefs(gains, st, options):
     """The per-joint gain rows the kernel reads (COEFS), from the gains and the state's weights."""
-    fpid, nfsmc = FUSABLE[controller.name]
     head = st.head
     mus = gains.mu if options.share_mu else gains.mu_s
     c = gains.alpha * (mus if options.eq8 == "paper" else 1.0)
@@ -280,6 +273,8 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
     """``loop._control_period`` (same arguments, same results to rounding) as one Pallas kernel;
     ``block`` arms per program (default BLOCK), ``num_warps`` (default NUM_WARPS)."""
     check(controller, cfg, options, mjx_model)
+    if not isinstance(st.gl, GLBlocks):
+        raise ValueError("backend='fused': the controller state has no GL blocks (ControlOptions.gl_block = 0)")
     fpid, nfsmc = FUSABLE[controller.name]
     b = int(options.gl_block)
     statics = dict(near=NEAR, fpid=fpid, nfsmc=nfsmc, switch=options.sign, phi=float(options.phi), model_friction=bool(options.model_friction),
@@ -294,7 +289,7 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         gl = st.gl
         near = jnp.pad(jnp.asarray(gl.near, dt), [(0, 0)] * (gl.near.ndim - 1) + [(0, 1)])  # (.., 7, 4, 2b)
         xs = [q, v, y, st.integral, E, gl.rbuf.reshape(gl.rbuf.shape[:-2] + (-1,)), gl.far.reshape(gl.far.shape[:-3] + (-1,)),
-              _coefs(controller, gains, st, options).astype(dt), jnp.broadcast_to(near, near.shape[:-3] + (N_JOINTS, 4, 2 * b)).reshape(near.shape[:-3] + (-1,)),
+              _coefs(gains, st, options).astype(dt), jnp.broadcast_to(near, near.shape[:-3] + (N_JOINTS, 4, 2 * b)).reshape(near.shape[:-3] + (-1,)),
               _pack([r, rd, rdd]).astype(dt), (gl.count % b).astype(jnp.int32).reshape(gl.count.shape + (1,))]
         if pk is None:
             pp = plant_params
@@ -317,6 +312,4 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         return jax.vjp(xla, *res)[1](g)
 
     fused.defvjp(fwd, bwd)
-    if not isinstance(st.gl, GLBlocks):
-        raise ValueError("backend='fused': the controller state has no GL blocks (ControlOptions.gl_block = 0)")
     return fused(plant_params, nominal, gains, st, q, v, y, r, rd, rdd, E)

@@ -78,28 +78,6 @@ def test_fused_with_traced_parameters_gains_and_orders():
     assert float(jnp.max(jnp.abs(a.q[0] - a.q[2]))) > 1e-4  # the draws changed the loop
 
 
-@pytest.mark.slow
-def test_fused_gradient_equals_native():
-    """A gradient through the fused loop (its backward pass is the native one's) equals the native
-    gradient (~60 s to compile both: marked slow)."""
-    base = _plant()
-    ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
-    cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, integrator="euler", substeps=1, friction_smooth=0.01)
-    opts = mj.ControlOptions(memory_s=0.03, gl_block=8, sign="tanh")
-    keys = jax.random.split(jax.random.key(2), 3)
-
-    def loss(kp, be):
-        g = mj.make_gains(**{**GAINS, "kp": kp})
-        tr = jax.vmap(lambda k: mj.rollout(base, base, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend=be))(keys)
-        return jnp.mean(tr.e ** 2)
-
-    kp = jnp.full(7, 20.0)
-    (va, ga), (vb, gb) = (jax.jit(jax.value_and_grad(lambda k, be=be: loss(k, be)))(kp) for be in ("native", "fused"))
-    np.testing.assert_allclose(vb, va, rtol=1e-12)
-    np.testing.assert_allclose(gb, ga, rtol=1e-8, atol=1e-16)
-    assert float(jnp.max(jnp.abs(ga))) > 0
-
-
 def test_fused_kernel_lowers_for_a_gpu(monkeypatch):
     """The float32 loop lowers for CUDA without a GPU, x64 off as there, with the parameters compiled
     in and drawn: ONE Triton kernel per control period, its block buffer updated in place (aliased)."""

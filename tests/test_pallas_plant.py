@@ -147,9 +147,11 @@ def test_kernels_lower_for_a_gpu(monkeypatch):
 
 
 @pytest.mark.slow
-def test_closed_loop_gradient_equals_native():
-    """The gradient of a tracking cost through a batch of closed loops with the Pallas plant (its
-    backward pass is the XLA VJP) equals the native one (~45 s each to compile: marked slow)."""
+@pytest.mark.parametrize("backend", ["pallas", "fused"])
+def test_closed_loop_gradient_equals_native(backend):
+    """The gradient of a tracking cost through a batch of closed loops with the Pallas plant, or with
+    the fused control period (marse_jax.pallas_loop) -- the backward pass of both is the XLA one --
+    equals the native one (~45 s each to compile: marked slow)."""
     p = _params()
     ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
     cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, friction_smooth=0.01, integrator="euler", substeps=1)
@@ -162,7 +164,7 @@ def test_closed_loop_gradient_equals_native():
         return jnp.mean(tr.e ** 2)
 
     kp = jnp.full(7, 20.0)
-    (va, ga), (vb, gb) = (jax.jit(jax.value_and_grad(lambda k, be=be: loss(k, be)))(kp) for be in ("native", "pallas"))
+    (va, ga), (vb, gb) = (jax.jit(jax.value_and_grad(lambda k, be=be: loss(k, be)))(kp) for be in ("native", backend))
     np.testing.assert_allclose(vb, va, rtol=1e-12)
     np.testing.assert_allclose(gb, ga, rtol=1e-8, atol=1e-14)
     assert float(jnp.max(jnp.abs(ga))) > 1e-5  # the gains move the cost (no saturation flattening it)
