@@ -115,14 +115,15 @@ def ours(B, steps, dtype, reps, backend="native", integrator="rk4", gl_block=0):
         # Bytes: the history every step must read (the weight tables are shared by the batch):
         # 7 joints x L samples per step; with GL blocks of b, the block's samples (7 b) and far
         # parts (7 x 4) per step, and per block the delay line's P spectra of b + 1 complex numbers
-        # read and written (7 x P x (b+1) x 2 x 2) and the far parts written (7 x 4 x b).
+        # read (7 x P x (b+1) x 2; a ring buffer: one spectrum written, 7 x (b+1) x 2) and the far
+        # parts written (7 x 4 x b).
         # XLA's "bytes accessed" counts every operand of every op, caches ignored. With blocks its
         # FLOP count includes one flush per step (the outer scan body is counted once, like the
         # inner): an upper bound on the FLOPs per step.
         L = int(round(opts.memory_s / cfg.h))
         if gl_block:
             b, P = gl_block, mj.fractional.gl_block_partitions(L, gl_block)
-            words = 7 * b + 28 + (7 * P * (b + 1) * 4 + 28 * b) / b
+            words = 7 * b + 28 + (7 * P * (b + 1) * 2 + 7 * (b + 1) * 2 + 28 * b) / b
         else:
             words = 7 * L
         cost = {"flops": float(ca.get("flops", 0)) / B, "bytes": words * jnp.dtype(dtype).itemsize,
