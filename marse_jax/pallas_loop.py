@@ -37,7 +37,7 @@ import numpy as np
 from . import dynamics as D
 from .controllers import ControlOptions, Controller
 from .fractional import GLBlocks
-from .pallas_plant import DYNAMIC, KINEMATIC, _Arm, _compiled_in, _integrate, _interpret, _links, _operands, _sign, _unkey
+from .pallas_plant import DYNAMIC, KINEMATIC, _Arm, _compiled_in, _friction, _integrate, _interpret, _links, _operands, _sign, _unkey
 from .params import N_JOINTS
 
 BLOCK = 128  # arms per program
@@ -80,12 +80,10 @@ def _period(x, plant: _Arm, nom: _Arm, consts, opt):
     q, v, yp, integ, E, r, rd, rdd, co = (x[k] for k in ("q", "v", "y", "integral", "E", "r", "rd", "rdd", "coef"))
     past = x["past"]
     bl, lim = consts
-    # the encoder reading: plant.backlash (width 0 -> y = q)
-    y = [jnp.where(bl[j] > 0, jnp.clip(yp[j], q[j] - 0.5 * bl[j], q[j] + 0.5 * bl[j]), q[j]) if not isinstance(bl[j], float)
-         else (q[j] if bl[j] == 0 else jnp.clip(yp[j], q[j] - 0.5 * bl[j], q[j] + 0.5 * bl[j])) for j in J]
+    y = [_play(yp[j], q[j], bl[j]) for j in J]  # the encoder reading
     e = [r[j] - y[j] for j in J]
     ed = [rd[j] - v[j] for j in J]
-    sgn_e = [_sign(e[j], 0.0) for j in J]
+    e2s = [e[j] * e[j] * _sign(e[j], 0.0) for j in J]  # e^2 sign(e), eq 6 and eq 10
     c = {k: co[i] for i, k in enumerate(COEFS)}
     # the surface, eq 6 (controllers._surface): de/dt + alpha (D^mu_s e) + lambda int e^2 sign(e)
     s = [ed[j] + c["alpha"][j] * (past[j][3] + c["head3"][j] * e[j]) + c["lam"][j] * integ[j] for j in J]
@@ -100,22 +98,29 @@ def _period(x, plant: _Arm, nom: _Arm, consts, opt):
             z = [jnp.tanh(s[j] / opt["phi"]) for j in J]
         else:
             z = [jnp.clip(s[j] / opt["phi"], -1.0, 1.0) for j in J]
-        F = [nom.fv[j] * v[j] + nom.fc[j] * _sign(v[j], 0.0) for j in J] if opt["model_friction"] else None
+        F = _friction(nom, v, 0.0) if opt["model_friction"] else None
         u = [(u[j] + F[j] if F else u[j]) + c["ks"][j] * z[j] for j in J]
     if opt["fpid"]:
         u = [u[j] + c["K"][j] * e[j] for j in J]
     if opt["nfsmc"]:
-        a = [rdd[j] + c["c"][j] * past[j][2] + c["lam"][j] * e[j] * e[j] * sgn_e[j] + c["chead2"][j] * e[j] for j in J]
+        a = [rdd[j] + c["c"][j] * past[j][2] + c["lam"][j] * e2s[j] + c["chead2"][j] * e[j] for j in J]
         tau = D._newton_euler(_links(nom, y), v, a, nom.g)
         u = [u[j] + tau[j] for j in J]
     if lim is not None:
         u = [jnp.clip(u[j], -lim[j], lim[j]) for j in J]
-    integ1 = [integ[j] + opt["T"] * e[j] * e[j] * sgn_e[j] for j in J]
+    integ1 = [integ[j] + opt["T"] * e2s[j] for j in J]
     f = [u[j] - E[j] for j in J]
     hp, n = opt["T"] / opt["substeps"], opt["substeps"]
     step = lambda qv: _integrate(plant, qv[0], qv[1], f, hp, opt["method"], opt["smooth"])
     q1, v1 = step((q, v)) if n == 1 else jax.lax.fori_loop(0, n, lambda _, qv: step(qv), (q, v))
     return (q1, v1, y, integ1, u, s), e
+
+
+def _play(y, x, width):
+    """plant.backlash for (block,) vectors; ``width`` a float (compiled in: 0 gives x) or a vector."""
+    if isinstance(width, float):
+        return x if width == 0 else jnp.clip(y, x - 0.5 * width, x + 0.5 * width)
+    return jnp.where(width > 0, jnp.clip(y, x - 0.5 * width, x + 0.5 * width), x)
 
 
 # the kernel's operands, in order, with their widths per arm (b: the GL block); the first seven are

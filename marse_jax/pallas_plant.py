@@ -127,11 +127,16 @@ def _sign(x, smooth):
     return jnp.where(x > 0, 1.0, jnp.where(x < 0, -1.0, 0.0)).astype(x.dtype)
 
 
+def _friction(arm: _Arm, v, smooth):
+    """plant.joint_friction for a list of 7 (block,) joint-velocity vectors."""
+    return [arm.fv[j] * v[j] + arm.fc[j] * _sign(v[j], smooth) for j in range(N_JOINTS)]
+
+
 def _acceleration(arm: _Arm, q, v, f, smooth):
     """qdd = M^-1 (f - F(v) - C v - G) (eq 3) for lists of (block,) vectors; f = tau - E."""
     links = _links(arm, q)
     b = D._newton_euler(links, v, None, arm.g)
-    fr = [arm.fv[j] * v[j] + arm.fc[j] * _sign(v[j], smooth) for j in range(N_JOINTS)]
+    fr = _friction(arm, v, smooth)
     rhs = [(f[j] - fr[j]) - b[j] for j in range(N_JOINTS)]
     return D._cholesky_solve(D._mass_matrix_entries(links), rhs)
 
