@@ -1,6 +1,6 @@
 """Where the closed loop's time goes, kernel by kernel: one profiled run of the suite's rollout.
 
-    python benchmarks/profile.py [--batch 65536] [--steps 256] [--backend fused] [--integrator euler] [--json FILE]
+    python benchmarks/profile.py [--batch 65536] [--steps 256] [--backend fused] [--integrator euler] [--unroll 1] [--json FILE]
 
 Compiles and warms the rollout that ``benchmarks/suite.py`` times (NCFPIDSMC, sampled loop, L = 1000,
 GL blocks), then runs it once more under ``jax.profiler.trace`` and reads the trace back with
@@ -59,6 +59,7 @@ def main(argv=None):
     ap.add_argument("--gl-block", type=int, default=64)
     ap.add_argument("--integrator", default="euler", choices=["rk4", "euler"])
     ap.add_argument("--backend", default="fused", choices=["native", "pallas", "fused"])
+    ap.add_argument("--unroll", type=int, default=1, help="LoopConfig.unroll: steps per compiled loop iteration")
     ap.add_argument("--top", type=int, default=12)
     ap.add_argument("--json")
     ap.add_argument("--hlo", help="also write the optimised HLO text here")
@@ -67,7 +68,7 @@ def main(argv=None):
     from jax.profiler import ProfileData
 
     f, keys, _, _ = ours_fn(args.batch, args.steps, jax.numpy.float32, backend=args.backend, integrator=args.integrator,
-                            gl_block=args.gl_block)
+                            gl_block=args.gl_block, unroll=args.unroll)
     t0 = time.perf_counter()
     comp = f.lower(keys).compile()
     t_compile = time.perf_counter() - t0
@@ -84,14 +85,14 @@ def main(argv=None):
             raise SystemExit(f"no .xplane.pb written under {d}")
         rows = summarize(ProfileData.from_file(path[0]), per, args.top)
     dev = jax.devices()[0]
-    print(f"{dev.device_kind} ({dev.platform}), {args.backend} {args.integrator}, batch {args.batch} x {args.steps} steps: "
+    print(f"{dev.device_kind} ({dev.platform}), {args.backend} {args.integrator} unroll {args.unroll}, batch {args.batch} x {args.steps} steps: "
           f"compile {t_compile:.1f} s, run {wall * 1e3:.1f} ms = {wall / per * 1e9:.2f} ns per arm-step ({per / wall:.3g} arm-steps/s)")
     for r in rows:
         print(f"  {r['plane']} / {r['line']}: {r['events']} events, {r['total_ns_per_arm_step']:.2f} ns per arm-step")
         for e in r["top"]:
             print(f"      {e['ns_per_arm_step']:8.3f} ns {100 * e['share']:5.1f} %  x{e['count']:<6d} {e['name']}")
     out = {"device": f"{dev.device_kind} ({dev.platform})", "backend": args.backend, "integrator": args.integrator,
-           "batch": args.batch, "steps": args.steps, "gl_block": args.gl_block, "compile_s": t_compile,
+           "batch": args.batch, "steps": args.steps, "gl_block": args.gl_block, "unroll": args.unroll, "compile_s": t_compile,
            "run_s": wall, "ns_per_arm_step": wall / per * 1e9, "lines": rows}
     if args.json:
         atomic_write(args.json, json.dumps(out, indent=1))

@@ -71,7 +71,7 @@ KP = KD = None  # set in main() (after the XLA flags): _pd_gains()
 MJ_INTEGRATOR = "RK4"  # MuJoCo's name for --integrator (set in main)
 
 
-def ours_fn(B, steps, dtype, backend="native", integrator="rk4", gl_block=0):
+def ours_fn(B, steps, dtype, backend="native", integrator="rk4", gl_block=0, unroll=1):
     """The jitted batch rollout that ours() times, its keys, and its options."""
     import jax
     import jax.numpy as jnp
@@ -82,7 +82,7 @@ def ours_fn(B, steps, dtype, backend="native", integrator="rk4", gl_block=0):
     p = jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x,
                      mj.add_human_arm(mj.etsmarse_params(), 75.0))
     g = mj.make_gains(dtype=dtype, kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
-    cfg = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5, integrator=integrator)
+    cfg = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5, integrator=integrator, unroll=unroll)
     opts = mj.ControlOptions(memory_s=1.0, gl_block=gl_block)
     ref = RF.hand_to_mouth()
     ctrl = mj.get_controller("NCFPIDSMC")
@@ -98,12 +98,12 @@ def ours_fn(B, steps, dtype, backend="native", integrator="rk4", gl_block=0):
     return jax.jit(run), jax.random.split(jax.random.PRNGKey(0), B), cfg, opts
 
 
-def ours(B, steps, dtype, reps, backend="native", integrator="rk4", gl_block=0):
+def ours(B, steps, dtype, reps, backend="native", integrator="rk4", gl_block=0, unroll=1):
     import jax.numpy as jnp
 
     import marse_jax as mj
 
-    f, keys, cfg, opts = ours_fn(B, steps, dtype, backend, integrator, gl_block)
+    f, keys, cfg, opts = ours_fn(B, steps, dtype, backend, integrator, gl_block, unroll)
     comp, t = _bench(f, keys, reps=reps)
     cost = None
     try:
@@ -229,6 +229,7 @@ def main(argv=None):
     ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx ours-ffi ours-pallas ours-fused mjx mujoco numpy")
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"], help="plant step of ours (and of MuJoCo, MJX)")
     ap.add_argument("--gl-block", type=int, default=64, help="ControlOptions.gl_block of ours (0: one ring-buffer GL sum per step)")
+    ap.add_argument("--unroll", type=int, default=1, help="LoopConfig.unroll of ours: steps per compiled loop iteration")
     ap.add_argument("--peak-flops", type=float)
     ap.add_argument("--peak-bw", type=float)
     ap.add_argument("--json")
@@ -269,13 +270,13 @@ def main(argv=None):
     def write(rows):
         out = {"device": f"{dev.device_kind} ({dev.platform})", "dtype": args.dtype, "steps": args.steps, "cpu_threads": os.cpu_count(),
                "integrator": args.integrator, "gl_block": args.gl_block, "batches_asked": args.batches,
-               "numpy_loop_steps_per_s": np_rate, "peak_flops": peak_flops, "peak_bw": peak_bw, "rows": rows}
+               "unroll": args.unroll, "numpy_loop_steps_per_s": np_rate, "peak_flops": peak_flops, "peak_bw": peak_bw, "rows": rows}
         if args.json:
             atomic_write(args.json, json.dumps(out, indent=1))
     for B in args.batches:
         row = {"batch": B}
         if "ours" not in args.skip:
-            c, r, cost = ours(B, args.steps, dtype, args.reps, integrator=args.integrator, gl_block=args.gl_block)
+            c, r, cost = ours(B, args.steps, dtype, args.reps, integrator=args.integrator, gl_block=args.gl_block, unroll=args.unroll)
             row.update(ours_steps_per_s=r, ours_compile_s=c, ours_cost_per_step=cost)
             if cost and peak_flops and peak_bw:
                 bound = min(peak_flops / max(cost["flops"], 1e-30), peak_bw / max(cost["bytes"], 1e-30))
@@ -283,7 +284,8 @@ def main(argv=None):
                 row["roofline_fraction"] = r / bound
         for name, backend in (("ours-mjx", "mjx"), ("ours-ffi", "ffi"), ("ours-pallas", "pallas"), ("ours-fused", "fused")):
             if name not in args.skip:
-                c, r, _ = ours(B, args.steps, dtype, args.reps, backend=backend, integrator=args.integrator, gl_block=args.gl_block)
+                c, r, _ = ours(B, args.steps, dtype, args.reps, backend=backend, integrator=args.integrator, gl_block=args.gl_block,
+                               unroll=args.unroll)
                 row.update({f"ours_{backend}_steps_per_s": r, f"ours_{backend}_compile_s": c})
         for k in ("pallas", "fused"):
             if "roofline_steps_per_s" in row and row.get(f"ours_{k}_steps_per_s"):

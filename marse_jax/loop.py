@@ -63,6 +63,7 @@ class LoopConfig(NamedTuple):
     friction_smooth: float = 0.0  # > 0: tanh(qd/width) for the plant's Coulomb sign
     checkpoint_every: int = 0  # > 0: rematerialise blocks of this many steps in reverse mode
     integrator: str = "rk4"  # sampled mode's plant integrator: "rk4" or "euler" (semi-implicit)
+    unroll: int = 1  # steps per iteration of the compiled loop over steps (lax.scan's unroll; same results)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -71,6 +72,8 @@ class LoopConfig(NamedTuple):
             raise ValueError(f"h = {self.h}; the step must be > 0 s")
         if int(self.substeps) < 1:
             raise ValueError(f"substeps = {self.substeps}; need >= 1")
+        if int(self.unroll) < 1:
+            raise ValueError(f"unroll = {self.unroll}; need >= 1 (steps per loop iteration)")
         if self.disturbance_sigma < 0:
             raise ValueError(f"disturbance_sigma = {self.disturbance_sigma}; must be >= 0")
         return self
@@ -271,11 +274,11 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         """The steps ``ks`` (a multiple of b of them when b > 0), flushing after every b; with
         blocks the carry is (loop carry, block-constant leaves)."""
         if not b:
-            return jax.lax.scan(body, carry, ks)
+            return jax.lax.scan(body, carry, ks, unroll=int(cfg.unroll))
 
         def blk(c, kb):
             inner, blockvals = c
-            inner, o = jax.lax.scan(lambda c_, k: body(c_, k, blockvals), inner, kb)
+            inner, o = jax.lax.scan(lambda c_, k: body(c_, k, blockvals), inner, kb, unroll=int(cfg.unroll))
             return flush(inner, blockvals), o
 
         c, o = jax.lax.scan(blk, carry, ks.reshape(-1, b))
