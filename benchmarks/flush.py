@@ -8,6 +8,7 @@ times inside a jitted scan whose carry is the delay line (so its one-slot update
 the loop); each form is checked equal to the library's (far parts to float32 rounding) before it is
 timed. Forms of Y[o, f] = sum_p spec[o, p, f] X[p, f]:
   library  -- fractional.gl_block_flush (complex multiply, sum over the slot axis);
+  packed   -- the same with the spectra packed real and the sum as a Pallas kernel (pallas_gl; GPU form);
   dot      -- the same as an einsum (a dot_general over the slots);
   split    -- the delay line as real and imaginary float32 arrays, four real products;
   pminor   -- the slot axis last (delay line (.., b+1, P)), the sum over the minor axis;
@@ -28,7 +29,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from tuning.config import atomic_write  # noqa: E402
 
 
-def forms():
+def forms(stp):
+    """The forms and their delay lines' initial values; ``stp``: the packed initial state."""
     import jax
     import jax.numpy as jnp
 
@@ -77,9 +79,13 @@ def forms():
         s = F.gl_block_flush(st._replace(fdl=dl))
         return s.far, s.fdl
 
-    init = {"library": lambda f: f, "dot": lambda f: f, "split": lambda f: (f.real, f.imag),
+    def packed(st, dl):  # the library's GPU form: spectra packed real, the sum as a Pallas kernel
+        s = F.gl_block_flush(st._replace(fdl=dl, spec=stp.spec))
+        return s.far, s.fdl
+
+    init = {"library": lambda f: f, "packed": lambda f: stp.fdl, "dot": lambda f: f, "split": lambda f: (f.real, f.imag),
             "pminor": lambda f: jnp.swapaxes(f, -1, -2), "unrolled": lambda f: f}
-    return {"library": library, "dot": dot, "split": split, "pminor": pminor, "unrolled": unrolled}, init
+    return {"library": library, "packed": packed, "dot": dot, "split": split, "pminor": pminor, "unrolled": unrolled}, init
 
 
 def main(argv=None):
@@ -101,9 +107,11 @@ def main(argv=None):
     B, b = args.batch, args.block
     orders = jnp.asarray(np.array([-0.5, 0.5, 0.5, 0.5] * 7).reshape(7, 4) * np.linspace(0.8, 1.2, 7)[:, None], jnp.float32)
     st0 = F.gl_block_init((7,), orders, 1e-3, args.memory, b, jnp.float32)
+    stp = F.gl_block_init((7,), orders, 1e-3, args.memory, b, jnp.float32, packed=True)
+    stp.spec, PACKED_FDL[0] = stp.spec, stp.fdl
     key = jax.random.PRNGKey(0)
     rb = jax.random.normal(key, (B, args.flushes, 7, b), jnp.float32)
-    fns, init = forms()
+    fns, init = forms(stp)
     names = args.only or list(fns)
 
     def make(name):

@@ -144,7 +144,7 @@ def _model_xml(actuators: bool):
     return xml
 
 
-def mjx_pd(B, steps, dtype, reps):
+def mjx_pd(B, steps, dtype, reps, unroll=1):
     import jax
     import jax.numpy as jnp
     import mujoco
@@ -164,7 +164,7 @@ def mjx_pd(B, steps, dtype, reps):
             tau = jnp.asarray(KP) * (r - d.qpos) + jnp.asarray(KD) * (rd - d.qvel)
             return mjx.step(m, d.replace(qfrc_applied=tau)), None
 
-        d, _ = jax.lax.scan(body, d0, jnp.arange(steps, dtype=d0.qpos.dtype))
+        d, _ = jax.lax.scan(body, d0, jnp.arange(steps, dtype=d0.qpos.dtype), unroll=unroll)
         return d.qpos
 
     f = jax.jit(jax.vmap(one))
@@ -229,7 +229,7 @@ def main(argv=None):
     ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx ours-ffi ours-pallas ours-fused mjx mujoco numpy")
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"], help="plant step of ours (and of MuJoCo, MJX)")
     ap.add_argument("--gl-block", type=int, default=64, help="ControlOptions.gl_block of ours (0: one ring-buffer GL sum per step)")
-    ap.add_argument("--unroll", type=int, default=1, help="LoopConfig.unroll of ours: steps per compiled loop iteration")
+    ap.add_argument("--unroll", type=int, default=1, help="steps per compiled loop iteration, of ours (LoopConfig.unroll) and of the MJX loop alike")
     ap.add_argument("--peak-flops", type=float)
     ap.add_argument("--peak-bw", type=float)
     ap.add_argument("--json")
@@ -292,7 +292,7 @@ def main(argv=None):
                 # the same arithmetic asked of the device, in fewer kernels: the same bound
                 row[f"{k}_roofline_fraction"] = row[f"ours_{k}_steps_per_s"] / row["roofline_steps_per_s"]
         if "mjx" not in args.skip:
-            c, r = mjx_pd(B, args.steps, dtype, args.reps)
+            c, r = mjx_pd(B, args.steps, dtype, args.reps, args.unroll)
             row.update(mjx_pd_steps_per_s=r, mjx_pd_compile_s=c)
         if "mujoco" not in args.skip:
             r, nt = mujoco_c(B, args.steps)

@@ -86,6 +86,9 @@ class ControlOptions(NamedTuple):
     memory_s: float = 1.0  # GL short memory, seconds (L = memory_s / h samples)
     model_friction: bool = True  # (d) u_eq includes the nominal friction F (eq 10's X F term)
     gl_block: int = 0  # GL sums: 0 = one ring-buffer sum per step; b > 0 = in blocks of b steps (FFT far part)
+    # the blocks' flush: "xla", "pallas" (its multiply-and-sum as one Pallas kernel: marse_jax.pallas_gl;
+    # b a power of 2 on a GPU), or "auto": "pallas" in rollouts with backend "pallas"/"fused" when b is one
+    gl_flush: str = "auto"
 
     def validate(self) -> "ControlOptions":
         if self.eq8 not in ("paper", "derivative"):
@@ -100,7 +103,16 @@ class ControlOptions(NamedTuple):
             raise ValueError(f"ControlOptions.memory_s = {self.memory_s}; give a memory > 0 s")
         if not isinstance(self.gl_block, int) or isinstance(self.gl_block, bool) or self.gl_block < 0:
             raise ValueError(f"ControlOptions.gl_block = {self.gl_block!r}; give 0 (per-step sums) or a block of b >= 1 steps")
+        if self.gl_flush not in ("auto", "xla", "pallas"):
+            raise ValueError(f"ControlOptions.gl_flush = {self.gl_flush!r}; use 'auto', 'xla' or 'pallas'")
         return self
+
+    def resolved(self, backend: str) -> "ControlOptions":
+        """These options with ``gl_flush="auto"`` made definite for a rollout on ``backend``."""
+        if self.gl_flush != "auto":
+            return self
+        b = self.gl_block
+        return self._replace(gl_flush="pallas" if backend in ("pallas", "fused") and b > 0 and b & (b - 1) == 0 else "xla")
 
 
 def switch(s, options: ControlOptions):
@@ -198,7 +210,7 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
     mus = _surface_mu(gains, options)
     orders = jnp.stack([mu, -mu, mus + 1.0, mus], axis=-1)  # (7, 4)
     if options.gl_block:
-        gl = fr.gl_block_init((N_JOINTS,), orders, h, L, options.gl_block, dt)
+        gl = fr.gl_block_init((N_JOINTS,), orders, h, L, options.gl_block, dt, packed=options.gl_flush == "pallas")
         tables = dtables = None
     else:
         gl = fr.gl_stream_init((N_JOINTS,), L, dt)

@@ -215,13 +215,17 @@ class GLBlocks(NamedTuple):
     per component and one inverse FFT per component and order are done per block, plus P (b+1)
     complex products per component and order: O(L + b log b) per block instead of O(b L).
     Exact up to rounding (FFT error ~ eps log b).
+
+    The spectra are complex, or *packed* as real (..., 2, b) arrays (``gl_block_init(packed=True)``,
+    :func:`marse_jax.pallas_gl.pack`): then the flush's multiply-and-sum runs as one Pallas kernel
+    (:func:`marse_jax.pallas_gl.mulsum`), the GPU form; the storage tells which.
     """
 
     rbuf: jax.Array  # S + (b,): this block's samples, newest-first: rbuf[..., b-1-i] holds position i
-    fdl: jax.Array  # S + (P, b+1) complex: rfft (size 2b) of the P blocks before this one, block j in slot j mod P
+    fdl: jax.Array  # S + (P, b+1) complex (or packed S + (P, 2, b)): rfft (size 2b) of the P blocks before this one, block j in slot j mod P
     far: jax.Array  # S + (n, b): the far part of each order's sum at each position of this block
     count: jax.Array  # () int32: samples pushed so far
-    spec: jax.Array  # S' + (n, P, b+1) complex, constant: rfft of each order's weight segments
+    spec: jax.Array  # S' + (n, P, b+1) complex (or packed S' + (n, P, 2, b)), constant: rfft of each order's weight segments
     near: jax.Array  # S' + (n, 2b-1), constant: near[..., m] = h^-mu w_{m-b+1} for m-b+1 >= 1, else 0
 
 
@@ -230,9 +234,10 @@ def gl_block_partitions(L: int, b: int) -> int:
     return max(1, (int(L) - 2) // int(b) + 1)
 
 
-def gl_block_init(shape, orders, h, L: int, b: int, dtype=jnp.float64) -> GLBlocks:
+def gl_block_init(shape, orders, h, L: int, b: int, dtype=jnp.float64, packed: bool = False) -> GLBlocks:
     """An empty history (zero before t = 0) of a signal of shape ``shape`` = S, with the weight
-    spectra of ``orders`` (shape S' + (n,), S' broadcasting against S) for memory L and block b."""
+    spectra of ``orders`` (shape S' + (n,), S' broadcasting against S) for memory L and block b;
+    ``packed``: spectra stored as real (..., 2, b) arrays, flushed by the Pallas kernel."""
     L, b = int(L), int(b)
     if b < 1:
         raise ValueError(f"gl_block_init: block = {b}; give a block of >= 1 samples")
@@ -246,9 +251,13 @@ def gl_block_init(shape, orders, h, L: int, b: int, dtype=jnp.float64) -> GLBloc
     near = jnp.where(lag >= 1, w[..., jnp.clip(lag, 0, None)], 0.0)  # S' + (n, 2b-1)
     n = orders.shape[-1]
     S = tuple(shape)
+    if packed:
+        from .pallas_gl import pack
+
+        spec = pack(spec)
     return GLBlocks(
         rbuf=jnp.zeros(S + (b,), dtype),
-        fdl=jnp.zeros(S + (P, b + 1), spec.dtype),
+        fdl=jnp.zeros(S + (P,) + spec.shape[-2 if packed else -1:], spec.dtype),
         far=jnp.zeros(S + (n, b), dtype),
         count=jnp.zeros((), jnp.int32),
         spec=spec,
@@ -279,15 +288,24 @@ def gl_block_flush(state: GLBlocks) -> GLBlocks:
     """Close a full block: its spectrum enters the delay line and the far parts of the next
     block are computed. Call when ``count`` is a multiple of b."""
     b = state.rbuf.shape[-1]
-    P = state.fdl.shape[-2]
+    packed = not jnp.iscomplexobj(state.fdl)
+    ax = -3 if packed else -2  # the slot axis
+    P = state.fdl.shape[ax]
     j = state.count // b - 1  # the block just filled
     X = jnp.fft.rfft(jnp.flip(state.rbuf, -1), n=2 * b, axis=-1)  # S + (b+1,)
-    fdl = jax.lax.dynamic_update_index_in_dim(state.fdl, X, j % P, axis=-2)
+    if packed:
+        from . import pallas_gl
+
+        X = pallas_gl.pack(X).astype(state.fdl.dtype)
+    fdl = jax.lax.dynamic_update_index_in_dim(state.fdl, X, j % P, axis=ax)
     # slot s holds block j' = j - ((j - s) mod P): p = j - j' + 1 blocks back, weight segment (j - s) mod P
-    spec = jnp.take(state.spec, (j - jnp.arange(P)) % P, axis=-2)
-    # multiply-and-sum, not a dot: a dot over p wants fdl laid out (S, f, p) and XLA transposes the
-    # whole delay line each flush to get it (benchmarks/kernels.py); the sum reads it once
-    Y = jnp.sum(spec * fdl[..., None, :, :], axis=-2)
+    spec = jnp.take(state.spec, (j - jnp.arange(P)) % P, axis=ax)
+    if packed:  # one Pallas kernel (XLA's sum below runs at ~1/6 of a GPU's bandwidth: pallas_gl)
+        Y = pallas_gl.unpack(pallas_gl.mulsum(fdl, spec))
+    else:
+        # multiply-and-sum, not a dot: a dot over p wants fdl laid out (S, f, p) and XLA transposes
+        # the whole delay line each flush to get it (benchmarks/kernels.py); the sum reads it once
+        Y = jnp.sum(spec * fdl[..., None, :, :], axis=-2)
     far = jnp.fft.irfft(Y, n=2 * b, axis=-1)[..., b - 1 : 2 * b - 1].astype(state.far.dtype)
     return state._replace(fdl=fdl, far=far)
 

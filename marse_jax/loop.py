@@ -193,7 +193,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         from .mjx_plant import mjx_model as _build
 
         mjx_model = _build(plant_params, cfg.h / cfg.substeps if cfg.mode == "sampled" else cfg.h, cfg.integrator)
-    options.validate()
+    options = options.validate().resolved(backend)
     dt = plant_params.mass.dtype
     h = cfg.h
     n = int(round(duration / h))

@@ -97,16 +97,18 @@ def test_past_sum_plus_newest_equals_offline():
             np.testing.assert_allclose(out[:, j, n], ref, rtol=1e-10, atol=1e-12 * float(jnp.abs(ref).max()))
 
 
+@pytest.mark.parametrize("packed", [False, True])
 @pytest.mark.parametrize("b", [1, 7, 16, 64, 150])
-def test_gl_blocks_equal_offline(b):
+def test_gl_blocks_equal_offline(b, packed):
     # GLBlocks (FFT far part once per block + direct near part), flushed every b pushes, against
     # the explicit Toeplitz product of eq 35 at every step: block sizes that divide the signal or
-    # not, b = 1 (all far), b > L (all near at first, far reaching past the memory).
+    # not, b = 1 (all far), b > L (all near at first, far reaching past the memory). Packed: the
+    # spectra as real arrays, the flush's multiply-and-sum by the Pallas kernel (interpreted here).
     rng = np.random.default_rng(5)
     n, h, L = 333, 1e-3, 100
     x = jnp.asarray(rng.normal(size=(n, 7)))
     mus = jnp.asarray(rng.uniform(-1.9, 2.9, size=(7, 3)))
-    st = fr.gl_block_init((7,), mus, h, L, b)
+    st = fr.gl_block_init((7,), mus, h, L, b, packed=packed)
     push = jax.jit(fr.gl_block_push)
     flush = jax.jit(fr.gl_block_flush)
     past = jax.jit(fr.gl_block_past)
