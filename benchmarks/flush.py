@@ -108,7 +108,6 @@ def main(argv=None):
     orders = jnp.asarray(np.array([-0.5, 0.5, 0.5, 0.5] * 7).reshape(7, 4) * np.linspace(0.8, 1.2, 7)[:, None], jnp.float32)
     st0 = F.gl_block_init((7,), orders, 1e-3, args.memory, b, jnp.float32)
     stp = F.gl_block_init((7,), orders, 1e-3, args.memory, b, jnp.float32, packed=True)
-    stp.spec, PACKED_FDL[0] = stp.spec, stp.fdl
     key = jax.random.PRNGKey(0)
     rb = jax.random.normal(key, (B, args.flushes, 7, b), jnp.float32)
     fns, init = forms(stp)
