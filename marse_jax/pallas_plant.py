@@ -40,18 +40,7 @@ from . import plant
 from .params import N_JOINTS, ArmParams
 
 ROWS = 8  # joints padded to a power of two (Triton block shapes)
-BLOCK = 0  # arms per program; 0: from the batch (auto_block)
-
-
-def auto_block(B: int) -> int:
-    """Arms per program for a batch of B: 128 (4 warps) once that gives >= 256 programs, else 64,
-    else 32 (one warp). At small batches fewer arms per program spread the batch over more of the
-    GPU's SMs (an H200 has 132): at 4096 arms, 128 per program kept 32 SMs busy and the plant kernel
-    took 5.6 us a step (benchmarks/profile.py)."""
-    for blk in (128, 64):
-        if B >= 256 * blk:
-            return blk
-    return 32
+BLOCK = 128  # arms per program
 
 
 KINEMATIC = ("alpha", "a", "d", "theta_offset", "gravity")
@@ -178,11 +167,10 @@ def _integrate(arm: _Arm, q, v, f, h, method, smooth):
     return [q[j] + h * aq[j] for j in n], [v[j] + h * av[j] for j in n]
 
 
-def _arm_kernel(fn, n_in: int, n_out: int, block: int, interpret: bool):
+def _arm_kernel(fn, n_in: int, n_out: int, block: int, interpret: bool, num_warps: int = 4):
     """A function of ``n_in`` arrays of shape (..., 7) (equal leading shapes) returning ``n_out``
     such arrays, that runs ``fn`` (lists of 7 (block,) vectors in, lists out) as one Pallas kernel
-    over all the arms (``block`` per program, 0: :func:`auto_block`; one warp per 32 arms), and
-    batches under ``vmap`` into the same single launch."""
+    over all the arms, and batches under ``vmap`` into the same single launch."""
     from jax.experimental import pallas as pl
 
     def kernel(*refs):
@@ -196,17 +184,16 @@ def _arm_kernel(fn, n_in: int, n_out: int, block: int, interpret: bool):
     def launch(*xs):
         lead = xs[0].shape[:-1]
         B = int(np.prod(lead, dtype=np.int64))
-        blk = block or auto_block(B)
-        Bp = -(-B // blk) * blk
+        Bp = -(-B // block) * block
         lay = lambda x: jnp.pad(x.reshape(B, N_JOINTS).T, ((0, ROWS - N_JOINTS), (0, Bp - B)))
-        spec = pl.BlockSpec((ROWS, blk), lambda i: (0, i))
+        spec = pl.BlockSpec((ROWS, block), lambda i: (0, i))
         shape = jax.ShapeDtypeStruct((ROWS, Bp), xs[0].dtype)
         params = None
         if not interpret:
             from jax.experimental.pallas import triton as plt  # the Triton lowering (Mosaic GPU's lacks sqrt here)
 
-            params = plt.CompilerParams(num_warps=max(1, blk // 32), num_stages=1)
-        outs = pl.pallas_call(kernel, out_shape=(shape,) * n_out, grid=(Bp // blk,), in_specs=[spec] * n_in,
+            params = plt.CompilerParams(num_warps=num_warps, num_stages=1)
+        outs = pl.pallas_call(kernel, out_shape=(shape,) * n_out, grid=(Bp // block,), in_specs=[spec] * n_in,
                               out_specs=(spec,) * n_out, interpret=interpret, compiler_params=params)(*(lay(x) for x in xs))
         return tuple(o[:N_JOINTS, :B].T.reshape(lead + (N_JOINTS,)) for o in outs)
 
