@@ -272,10 +272,8 @@ def gl_block_past(state: GLBlocks):
     i = state.count % b
     near = jax.lax.dynamic_slice_in_dim(state.near, i, b, axis=-1)  # S' + (n, b): lag i - position
     far = jax.lax.dynamic_index_in_dim(state.far, i, axis=-1, keepdims=False)
-    if not jnp.iscomplexobj(state.fdl):  # packed: the GPU form, where a dot here is a small GEMM kernel
-        # of its own each step (1.2 ns per arm-step at batch 4096 on an H200, benchmarks/profile.py);
-        # a multiply-and-sum fuses with the law around it
-        return far + jnp.sum(near * state.rbuf[..., None, :], -1)
+    # a dot, not a multiply-and-sum: on an H200 (benchmarks/profile.py, batch 4096 / 65 536) the sum
+    # became two reduce kernels per step and the loop 13 % / 29 % slower than with the dot's GEMM kernel
     return far + _einsum("...nb,...b->...n", near, state.rbuf)
 
 
