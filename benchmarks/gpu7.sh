@@ -1,11 +1,12 @@
-# The Euler rows Pallas plant vs MJX-PD after the packed Pallas flush and the near GL part as a
-# multiply-and-sum (one process each: 4096 .. 262 144 as compiled by default, and 1024 / 4096 with
-# both loops unrolled 4 steps), the RK4 rows, one profile: `bash benchmarks/gpu7.sh`, .wheels carried.
+# The rows Pallas plant vs MJX-PD of the code as it is (Euler: 4096 .. 262 144 as compiled by default,
+# 1024 / 4096 with both loops unrolled 4 steps; RK4), one profile: `bash benchmarks/gpu7.sh`, .wheels
+# carried. (Its one run so far, at e761ba5, timed the near GL part as a multiply-and-sum, since
+# dropped: slower; not committed.)
 source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
 OUT=${OUT:-gpu_out}; mkdir -p $OUT
 nvidia-smi --query-gpu=name,memory.total --format=csv
 t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -${TAIL:-24}; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
 t 90 python benchmarks/suite.py --batches 4096 65536 262144 --skip ours ours-mjx ours-fused numpy mujoco --gl-block 64 --integrator euler --json $OUT/suite_euler_b64_packed.json
 t 110 python benchmarks/suite.py --batches 1024 4096 --skip ours ours-mjx ours-fused numpy mujoco --gl-block 64 --integrator euler --unroll 4 --json $OUT/suite_euler_b64_packed_u4.json
-t 70 python benchmarks/suite.py --batches 4096 65536 --skip ours ours-mjx ours-fused numpy mujoco --gl-block 64 --integrator rk4 --json $OUT/suite_rk4_b64_packed.json
+t 130 python benchmarks/suite.py --batches 4096 65536 --skip ours ours-mjx ours-fused numpy mujoco --gl-block 64 --integrator rk4 --json $OUT/suite_rk4_b64_packed.json
 TAIL=14 t 25 python benchmarks/profile.py --batch 4096 --backend pallas --top 10 --unroll 4 --json $OUT/profile_euler_pallas_4096_u4.json

@@ -273,3 +273,18 @@ def test_gl_block_option_refused_when_bad():
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="gl_block"):
             C.ControlOptions(gl_block=bad).validate()
+
+
+def test_unrolled_loop_equals_rolled():
+    """LoopConfig.unroll (steps per compiled loop iteration) changes how the loop is compiled, not
+    what it computes: equal to rounding, with a length that is no multiple of the unroll or the block."""
+    p = mj.ideal(mj.etsmarse_params())
+    g = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+    opts = C.ControlOptions(memory_s=0.05, gl_block=16, sign="tanh")
+    run = lambda u: R.rollout(p, p, C.NCFPIDSMC, g, RF.hand_to_mouth(), 0.101, jax.random.PRNGKey(1), options=opts,
+                              cfg=R.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5, unroll=u))
+    a, c = run(1), run(3)
+    np.testing.assert_allclose(c.q, a.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(c.u, a.u, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="unroll"):
+        R.LoopConfig(unroll=0).validate()
