@@ -138,7 +138,11 @@ def mulsum(X, S, interpret=None):
     n = S.shape[-4]
     if X.shape[-2] != 2 or S.shape[-2:] != (2, b) or S.shape[-3] != P or S.shape[-5] != X.shape[-4]:
         raise ValueError(f"pallas_gl.mulsum: packed shapes (..., c, P, 2, b) and (c, n, P, 2, b) expected; got {X.shape}, {S.shape}")
-    op = _op(int(P), int(n), int(b), _interpret(interpret))
+    interp = _interpret(interpret)
+    if not interp and b & (b - 1):
+        raise ValueError(f"pallas_gl.mulsum: the GPU kernel needs a block of 2^k samples (Triton tiles); ControlOptions.gl_block = {b}: "
+                         "give a power of 2 (e.g. 64), or ControlOptions.gl_flush = 'xla'")
+    op = _op(int(P), int(n), int(b), interp)
 
     @jax.custom_vjp
     def f(X, S):

@@ -71,6 +71,8 @@ def test_mulsum_lowers_for_a_gpu(monkeypatch):
         S = jnp.zeros((7, 4, 16, 2, 64), jnp.float32)
         text = jax.jit(jax.vmap(lambda x: pallas_gl.mulsum(x, S))).trace(X).lower(lowering_platforms=("cuda",)).as_text()
     assert sum("xla.gpu.triton" in line for line in text.splitlines()) == 1
+    with pytest.raises(ValueError, match="gl_block = 48"):  # Triton tiles: b a power of 2, said before lowering
+        pallas_gl.mulsum(X[..., :48], S[..., :48])
 
 
 def test_gl_flush_option():
