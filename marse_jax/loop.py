@@ -157,6 +157,8 @@ def rollout(
     ``backend="pallas"`` (GPU; sampled mode): the same two as single Pallas kernels
     (:mod:`marse_jax.pallas_plant`: one launch per substep for the whole batch instead of ~150 XLA
     kernels); concrete parameters are compiled in, traced ones (parameter draws) are kernel operands.
+    With GL blocks of 2^k samples the blocks' flush sums its spectra in a Pallas kernel too
+    (``ControlOptions.gl_flush``, :mod:`marse_jax.pallas_gl`; also for ``"fused"``).
     Off a GPU it runs in Pallas' interpreter (for tests only: slow).
 
     ``backend="fused"`` (GPU; sampled mode; the fractional controllers with ``options.gl_block`` > 0):
