@@ -142,11 +142,14 @@ class AffineLaw(NamedTuple):
     """u = u_bar + K_e e + K_ed de/dt + [M a + b with a = a_bar + A_e * e + A_ed * de/dt].
 
     The bracket (the nominal-model part) is present when ``a_bar`` is not None; M and b are the
-    controller's model at the measured state (see :meth:`at` and :meth:`resolve`)."""
+    controller's model at the measured state (see :meth:`at` and :meth:`resolve`). K_e and K_ed are
+    (7,) when diagonal (every law here: each joint's gains act on its own error; applied as a
+    product, not as a matrix product -- on a GPU each 7 x 7 product was a GEMM kernel of its own per
+    step, one of them with a zero matrix) or (7, 7) (after :meth:`resolve`)."""
 
     u_bar: jax.Array  # (7,)
-    K_e: jax.Array  # (7, 7)
-    K_ed: jax.Array  # (7, 7)
+    K_e: jax.Array  # (7,) diagonal or (7, 7)
+    K_ed: jax.Array  # (7,) diagonal or (7, 7)
     a_bar: jax.Array | None = None  # (7,) acceleration part of the model term
     A_e: jax.Array | None = None  # (7,) its gain on e (diagonal)
     A_ed: jax.Array | None = None  # (7,) its gain on de/dt (diagonal)
@@ -157,7 +160,7 @@ class AffineLaw(NamedTuple):
     def at(self, e, ed, model=None):
         """The torque at (e, ed); ``model(a)`` returns M a + b of the nominal model (needed when
         the law has a model part), e.g. ``lambda a: dynamics.inverse_dynamics(nominal, q, qd, a)``."""
-        u = self.u_bar + self.K_e @ e + self.K_ed @ ed
+        u = self.u_bar + _apply(self.K_e, e) + _apply(self.K_ed, ed)
         if self.a_bar is None:
             return u
         if model is None:
@@ -167,8 +170,17 @@ class AffineLaw(NamedTuple):
     def resolve(self, M, b) -> "AffineLaw":
         """The same law with the model part multiplied out (u = u_bar + K_e e + K_ed de/dt)."""
         if self.a_bar is None:
-            return self
-        return AffineLaw(self.u_bar + M @ self.a_bar + b, self.K_e + M * self.A_e[None, :], self.K_ed + M * self.A_ed[None, :])
+            return self._replace(K_e=_matrix(self.K_e), K_ed=_matrix(self.K_ed))
+        return AffineLaw(self.u_bar + M @ self.a_bar + b, _matrix(self.K_e) + M * self.A_e[None, :], _matrix(self.K_ed) + M * self.A_ed[None, :])
+
+
+def _apply(K, x):
+    """K x for a gain given as its diagonal (7,) or as a matrix (7, 7)."""
+    return K * x if K.ndim == 1 else K @ x
+
+
+def _matrix(K):
+    return jnp.diag(K) if K.ndim == 1 else K
 
 
 class Controller(NamedTuple):
@@ -271,7 +283,7 @@ def _fpid_affine(st, gains, hist):
     """FPID, eq (23): K_p e + K_i D^-mu e + K_d D^mu e, as u_bar + diag(K) e."""
     u_bar = gains.ki * hist[:, 1] + gains.kd * hist[:, 0]
     k = gains.kp + gains.ki * st.head[:, 1] + gains.kd * st.head[:, 0]
-    return u_bar, jnp.diag(k)
+    return u_bar, k
 
 
 def _surface(st, gains, ctx, options, hist_surf):
@@ -301,7 +313,7 @@ def _fractional_controller(name, use_fpid, use_nfsmc):
         hist, hist_surf = _history_parts(st, h, options)
         dt = ctx.e.dtype
         u_bar = jnp.zeros(N_JOINTS, dt)
-        K_e = jnp.zeros((N_JOINTS, N_JOINTS), dt)
+        K_e = jnp.zeros(N_JOINTS, dt)  # diagonal
         if use_fpid:
             ub, ke = _fpid_affine(st, gains, hist)
             u_bar, K_e = u_bar + ub, K_e + ke
@@ -341,8 +353,8 @@ def _pid():
 
     def law(st, gains, ctx, options, h):
         u_bar = gains.ki * st.integral
-        K_e = jnp.diag(gains.kp + gains.ki * h)  # the rectangle rule includes the newest sample
-        return AffineLaw(u_bar, K_e, jnp.diag(gains.kd)), jnp.zeros_like(ctx.e)
+        K_e = gains.kp + gains.ki * h  # (diagonal) the rectangle rule includes the newest sample
+        return AffineLaw(u_bar, K_e, gains.kd), jnp.zeros_like(ctx.e)
 
     def update(st, gains, e, h, options):
         return IntegralState(st.integral + h * e)
@@ -358,7 +370,7 @@ def _computed_torque():
 
     def law(st, gains, ctx, options, h):
         u_bar = ctx.F if options.model_friction else jnp.zeros_like(ctx.F)
-        Z = jnp.zeros((N_JOINTS, N_JOINTS), ctx.e.dtype)
+        Z = jnp.zeros(N_JOINTS, ctx.e.dtype)
         return AffineLaw(u_bar, Z, Z, ctx.rdd, gains.kp, gains.kd), jnp.zeros_like(ctx.e)
 
     def update(st, gains, e, h, options):
@@ -376,7 +388,7 @@ def _classical_smc():
     def law(st, gains, ctx, options, h):
         s = ctx.ed + gains.lam * ctx.e
         u_bar = (ctx.F if options.model_friction else jnp.zeros_like(ctx.F)) + gains.ks * switch(s, options)
-        Z = jnp.zeros((N_JOINTS, N_JOINTS), ctx.e.dtype)
+        Z = jnp.zeros(N_JOINTS, ctx.e.dtype)
         return AffineLaw(u_bar, Z, Z, ctx.rdd, jnp.zeros_like(ctx.e), gains.lam), s
 
     def update(st, gains, e, h, options):

@@ -339,8 +339,9 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, noise,
     r0, rd0, rdd0 = reference(k.astype(dt) * h)
     ctx = _context(nominal, q, v, r1, rd1, rdd1)._replace(e=r0 - q, ed=rd0 - v)
     law, s = controller.law(st, gains, ctx, options, h)
-    if law.a_bar is not None:  # the model part, multiplied out (the implicit step needs K_e as a matrix)
-        law = law.resolve(*dynamics.dynamics_terms(nominal, q, v))
+    # the model part multiplied out, K_e and K_ed as matrices (the implicit step needs them so)
+    model = dynamics.dynamics_terms(nominal, q, v) if law.a_bar is not None else (None, None)
+    law = law.resolve(*model)
     if mjx_model is None:
         Mp, bp = dynamics.dynamics_terms(plant_params, q, v)
     else:
