@@ -16,15 +16,18 @@ vector held in registers, and only q, qd and the torque cross device memory.
 Layout: the arms on the lanes -- (8, B) arrays, joints on rows (one padded row) -- so every load is
 contiguous across arms. Batching: :func:`step` is written for one arm; under ``vmap`` (any operand
 batched, nested vmaps too) a ``custom_vmap`` rule hands the whole batch to one kernel launch.
-Reverse mode: a ``custom_vjp`` whose backward pass is the VJP of the XLA form (the forward pass is
-recomputed there), so gradients are those of :mod:`marse_jax.plant` and only the forward pass is
-faster.
+Reverse mode: a ``custom_vjp`` whose backward pass is one *adjoint kernel* per call: ``jax.vjp`` of
+the kernel's own code traced on the (block,) vectors inside a second kernel (the forward pass
+recomputed in registers, then transposed; RK4's stages written out, since a loop's VJP inside a
+kernel would stack its residuals) -- or, with ``ADJOINT = "xla"``, the VJP of the XLA form (on a GPU
+hundreds of XLA kernels per step). Both give the gradients of :mod:`marse_jax.plant` (tested against
+finite differences).
 
 Parameters: when every field the step reads is concrete (closed over), they are compiled into
 the kernel as constants (the form ``benchmarks/suite.py`` times); when any is traced
 (``vmap`` over parameter draws in ``marse-mc`` / ``marse-tune``, or a gradient in them) they all go
 to the kernel as 22 more (..., 7) operands, one set per arm, and their cotangents come from the
-XLA VJP (this form is not timed on a GPU yet). Off a GPU the kernels run in Pallas' interpreter
+adjoint kernel too (this form is not timed on a GPU yet). Off a GPU the kernels run in Pallas' interpreter
 (correct, slow: for tests).
 """
 from __future__ import annotations
@@ -141,16 +144,23 @@ def _acceleration(arm: _Arm, q, v, f, smooth):
     return D._cholesky_solve(D._mass_matrix_entries(links), rhs)
 
 
-def _integrate(arm: _Arm, q, v, f, h, method, smooth):
+def _integrate(arm: _Arm, q, v, f, h, method, smooth, unrolled=False):
     """plant.step's arithmetic on lists of vectors: semi-implicit Euler, or RK4 with its four
     stages as a loop inside the kernel (one copy of the dynamics: a quarter of the code for
-    Triton to compile)."""
+    Triton to compile), or written out four times (``unrolled``: straight-line code, which reverse
+    mode can go through inside a kernel; a loop's VJP would stack its residuals)."""
     n = range(N_JOINTS)
     if method == "euler":
         a = _acceleration(arm, q, v, f, smooth)
         v1 = [v[j] + h * a[j] for j in n]
         return [q[j] + h * v1[j] for j in n], v1
     z = [jnp.zeros_like(q[0])] * N_JOINTS
+    if unrolled:
+        kq, kv, aq, av = z, z, z, z
+        for ci, bi in ((0.0, 1 / 6), (0.5, 2 / 6), (0.5, 2 / 6), (1.0, 1 / 6)):
+            kq, kv = [v[j] + ci * h * kv[j] for j in n], _acceleration(arm, [q[j] + ci * h * kq[j] for j in n], [v[j] + ci * h * kv[j] for j in n], f, smooth)
+            aq, av = [aq[j] + bi * kq[j] for j in n], [av[j] + bi * kv[j] for j in n]
+        return [q[j] + h * aq[j] for j in n], [v[j] + h * av[j] for j in n]
 
     def stage(i, c):
         kq, kv, aq, av = c
@@ -232,60 +242,72 @@ def _constant_params(P, dtype):
     return ArmParams(**{k: np.asarray(P.get(k, z)).astype(dtype) for k in ArmParams._fields})
 
 
+# How the kernels' reverse mode runs: "kernel" -- the VJP of the kernel's own code, traced on the
+# (block,) vectors inside one adjoint kernel per call (the forward pass recomputed in registers,
+# then transposed); "xla" -- the VJP of the XLA form (marse_jax.plant / dynamics): on a GPU
+# hundreds of XLA kernels per step. Read at call time (benchmarks set it to compare).
+ADJOINT = "kernel"
+
+
+def _adjoint(fn, n_in: int):
+    """(inputs, the outputs' cotangents) -> the inputs' cotangents, for ``fn`` on lists of vectors."""
+
+    def adj(*xs):
+        return jax.vjp(fn, *xs[:n_in])[1](tuple(xs[n_in:]))
+
+    return adj
+
+
+def _kernel_op(fn, back, xla, n_in: int, n_out: int, block: int, interpret: bool, adjoint: str):
+    """``fn`` as one kernel with a custom_vjp: the backward pass one adjoint kernel of ``back``
+    (``fn``'s arithmetic in a form reverse mode can go through inside a kernel) or the VJP of
+    ``xla`` (the same function in XLA); both return tuples of (..., 7) arrays."""
+    if adjoint not in ("kernel", "xla"):
+        raise ValueError(f"pallas_plant: adjoint = {adjoint!r}; use 'kernel' or 'xla'")
+    fused = _arm_kernel(fn, n_in, n_out, block, interpret)
+    if adjoint == "kernel":
+        adj = _arm_kernel(_adjoint(back, n_in), n_in + n_out, n_in, block, interpret)
+        bwd = lambda res, g: adj(*res, *g)
+    else:
+        bwd = lambda res, g: jax.vjp(xla, *res)[1](tuple(g))
+
+    @jax.custom_vjp
+    def op(*xs):
+        return fused(*xs)
+
+    op.defvjp(lambda *xs: (op(*xs), xs), bwd)
+    return op
+
+
 @functools.lru_cache(maxsize=64)
-def _step_op(key, h: float, method: str, smooth: float, block: int, interpret: bool):
+def _step_op(key, h: float, method: str, smooth: float, block: int, interpret: bool, adjoint: str):
     """The step as a custom_vjp op of (q, v, f[, the N_OPERANDS parameter operands]); ``key``: the
     compiled-in parameters, or None when they come as operands."""
     P = _unkey(key) if key is not None else None  # NumPy arrays: a jnp array made here would be a tracer of the first caller's trace
-    if P is None:
-        fn = lambda q, v, f, *rows: _integrate(_Arm.from_operands(rows), q, v, f, h, method, smooth)
-    else:
-        fn = lambda q, v, f: _integrate(_Arm.from_constants(P), q, v, f, h, method, smooth)
-    fused = _arm_kernel(fn, 3 + (N_OPERANDS if P is None else 0), 2, block, interpret)
+    arm = (lambda rows: _Arm.from_operands(rows)) if P is None else (lambda rows: _Arm.from_constants(P))
+    fn = lambda q, v, f, *rows: _integrate(arm(rows), q, v, f, h, method, smooth)
+    # the adjoint runs RK4's stages written out: a loop's VJP inside a kernel would stack its residuals
+    back = lambda q, v, f, *rows: _integrate(arm(rows), q, v, f, h, method, smooth, unrolled=True)
 
-    @jax.custom_vjp
-    def op(q, v, f, *rows):
-        return fused(q, v, f, *rows)
+    def xla(q, v, f, *rows):
+        p = _params_from(rows, q.dtype) if P is None else _constant_params(P, q.dtype)
+        return plant.step(p, q, v, f, h, method, 0.0, smooth)
 
-    def fwd(q, v, f, *rows):
-        return op(q, v, f, *rows), (q, v, f, *rows)
-
-    def bwd(res, g):
-        def xla(q, v, f, *rows):
-            p = _params_from(rows, q.dtype) if P is None else _constant_params(P, q.dtype)
-            return plant.step(p, q, v, f, h, method, 0.0, smooth)
-
-        return jax.vjp(xla, *res)[1](g)
-
-    op.defvjp(fwd, bwd)
-    return op
+    return _kernel_op(fn, back, xla, 3 + (N_OPERANDS if P is None else 0), 2, block, interpret, adjoint)
 
 
 @functools.lru_cache(maxsize=64)
-def _id_op(key, block: int, interpret: bool):
+def _id_op(key, block: int, interpret: bool, adjoint: str):
     P = _unkey(key) if key is not None else None
-    if P is None:
-        fn = lambda q, v, a, *rows: (_id(_Arm.from_operands(rows), q, v, a),)
-    else:
-        fn = lambda q, v, a: (_id(_Arm.from_constants(P), q, v, a),)
-    fused = _arm_kernel(fn, 3 + (N_OPERANDS_ID if P is None else 0), 1, block, interpret)
+    arm = (lambda rows: _Arm.from_operands(rows)) if P is None else (lambda rows: _Arm.from_constants(P))
+    fn = lambda q, v, a, *rows: (_id(arm(rows), q, v, a),)
 
-    @jax.custom_vjp
-    def op(q, v, a, *rows):
-        return fused(q, v, a, *rows)[0]
+    def xla(q, v, a, *rows):
+        p = _params_from(rows, q.dtype, friction=False) if P is None else _constant_params(P, q.dtype)
+        return (D.inverse_dynamics(p, q, v, a),)
 
-    def fwd(q, v, a, *rows):
-        return op(q, v, a, *rows), (q, v, a, *rows)
-
-    def bwd(res, g):
-        def xla(q, v, a, *rows):
-            p = _params_from(rows, q.dtype, friction=False) if P is None else _constant_params(P, q.dtype)
-            return D.inverse_dynamics(p, q, v, a)
-
-        return jax.vjp(xla, *res)[1](g)
-
-    op.defvjp(fwd, bwd)
-    return op
+    op = _kernel_op(fn, fn, xla, 3 + (N_OPERANDS_ID if P is None else 0), 1, block, interpret, adjoint)
+    return lambda *xs: op(*xs)[0]
 
 
 def _id(arm: _Arm, q, v, a):
@@ -301,22 +323,24 @@ def _prepare(*xs):
     return [jnp.broadcast_to(x, lead) for x in xs]
 
 
-def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_smooth=0.0, *, block=BLOCK, interpret=None):
+def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_smooth=0.0, *, block=BLOCK, interpret=None,
+         adjoint=None):
     """:func:`marse_jax.plant.step` (same arguments, same result to rounding) as one Pallas kernel.
     ``h``, ``method`` and ``friction_smooth`` must be Python numbers (compiled in), as must the
-    kinematic parameters; masses, inertias and friction may be traced (see the module docstring)."""
+    kinematic parameters; masses, inertias and friction may be traced (see the module docstring).
+    ``adjoint``: how reverse mode runs (default ADJOINT: "kernel" or "xla")."""
     if method not in plant.METHODS:
         raise ValueError(f"step: method={method!r} is not one of {plant.METHODS}")
     key = _compiled_in(params, KINEMATIC + DYNAMIC)
     dt = jnp.result_type(q, qd, tau)
     q, qd, tau, external, *rows = _prepare(q, qd, tau, external, *(_operands(params, dt) if key is None else []))
-    op = _step_op(key, float(h), method, float(friction_smooth), int(block), _interpret(interpret))
+    op = _step_op(key, float(h), method, float(friction_smooth), int(block), _interpret(interpret), adjoint or ADJOINT)
     return op(q, qd, tau - external, *rows)
 
 
-def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=None):
+def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=None, adjoint=None):
     """:func:`marse_jax.dynamics.inverse_dynamics` (tau = M qdd + C qd + G, eq 2) as one Pallas kernel."""
     key = _compiled_in(params, KINEMATIC + ("mass", "com", "inertia"))
     dt = jnp.result_type(q, qd, qdd)
     q, qd, qdd, *rows = _prepare(q, qd, qdd, *(_operands(params, dt, friction=False) if key is None else []))
-    return _id_op(key, int(block), _interpret(interpret))(q, qd, qdd, *rows)
+    return _id_op(key, int(block), _interpret(interpret), adjoint or ADJOINT)(q, qd, qdd, *rows)

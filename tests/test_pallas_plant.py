@@ -79,11 +79,14 @@ def test_equals_the_xla_step(method, smooth):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
 
 
-@pytest.mark.parametrize("method", ["euler", "rk4"])
-def test_gradient_matches_finite_differences(method):
-    """Reverse mode (the XLA form's VJP in the backward pass) against central differences of the
-    kernel itself, with respect to q, qd, tau, the disturbance and (traced: kernel operands) the
-    masses and viscous friction; and the inverse dynamics kernel's, w.r.t. q, qd, qdd, masses."""
+@pytest.mark.parametrize("method, adjoint", [("euler", "kernel"), ("rk4", "xla"),
+                                             pytest.param("rk4", "kernel", marks=pytest.mark.slow)])  # (its interpreter: 90 s)
+def test_gradient_matches_finite_differences(method, adjoint, monkeypatch):
+    """Reverse mode -- the adjoint kernel (pallas_plant.ADJOINT = "kernel": the VJP of the kernel's
+    code as one kernel) or the XLA form's VJP -- against central differences of the kernel itself,
+    with respect to q, qd, tau, the disturbance and (traced: kernel operands) the masses and viscous
+    friction; and the inverse dynamics kernel's, w.r.t. q, qd, qdd, masses."""
+    monkeypatch.setattr(pallas_plant, "ADJOINT", adjoint)
     p = _params()
     rng = np.random.default_rng(2)
     q, v, t, e = (jnp.asarray(rng.normal(size=7)) for _ in range(4))
@@ -91,7 +94,7 @@ def test_gradient_matches_finite_differences(method):
     loss = jax.jit(lambda *a: sum(jnp.dot(w[i], x) for i, x in enumerate(
         pallas_plant.step(p._replace(mass=a[4], friction_viscous=a[5]), a[0], a[1], a[2], 1e-2, method, a[3], 0.05))))
     assert_grad_matches_fd(loss, (q, v, t, e, p.mass, p.friction_viscous), (0, 1, 2, 3, 4, 5))
-    if method == "euler":
+    if method == "euler" or adjoint == "xla":
         tau = jax.jit(lambda a, b, c, m: jnp.dot(w[0], pallas_plant.inverse_dynamics(p._replace(mass=m), a, b, c)))
         assert_grad_matches_fd(tau, (q, v, t, p.mass), (0, 1, 2, 3))
 
@@ -144,6 +147,12 @@ def test_kernels_lower_for_a_gpu(monkeypatch):
             plants = jax.vmap(lambda s: p._replace(mass=p.mass * s))(jnp.linspace(0.8, 1.2, 256, dtype=jnp.float32))
             text = jax.jit(drawn).trace(plants, keys).lower(lowering_platforms=("cuda",)).as_text()
             assert text.count("triton") >= 2, f"{integ}, traced parameters: expected the two kernels"
+        # reverse mode: the adjoint kernels (pallas_plant.ADJOINT = "kernel") lower too -- per step the
+        # step's and the inverse dynamics' forward and adjoint kernels, per block the flush's sum
+        loss = lambda g: jnp.mean(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="pallas").e ** 2)(keys))
+        text = jax.jit(jax.grad(loss)).trace(g).lower(lowering_platforms=("cuda",)).as_text()
+        calls = [line for line in text.splitlines() if "xla.gpu.triton" in line]
+        assert len(calls) == 5, f"expected 5 kernels (step, inverse dynamics, their adjoints, the flush), found {len(calls)}"
 
 
 @pytest.mark.slow
