@@ -1,6 +1,7 @@
 """value_and_grad of the tuning loss against its forward pass, and peak memory (issue 5).
 
-    python benchmarks/grad.py [--seeds 1] [--horizons 1 5 10] [--checkpoint 0 100] [--backends native ffi] [--json FILE]
+    python benchmarks/grad.py [--seeds 1] [--horizons 1 5 10] [--checkpoint 0 100] [--backends native ffi pallas]
+                              [--integrator rk4] [--gl-block 0] [--unroll 1] [--json FILE]
 
 For each horizon (s, at the default scenario's 1 kHz sampled loop, 2 RK4 substeps) and each
 rematerialisation block (0 = none): compile time and run time of the forward batch loss and of
@@ -8,7 +9,9 @@ its value_and_grad, in the same process, their ratio, and peak memory: XLA's buf
 for the compiled program (temp + arguments + outputs; what the program needs on any device) and,
 on a GPU, the allocator's peak_bytes_in_use. Each row for each rollout backend: "native" (the
 model compiled by XLA) and "ffi" (the model compiled from C++ with its adjoint, CPU only; left out
-where it does not run).
+where it does not run), and "pallas" (the plant and the model term as Pallas kernels, their reverse
+mode as adjoint kernels: GPU; in Pallas' interpreter elsewhere). ``--integrator``, ``--gl-block``
+and ``--unroll`` change the scenario's plant integrator, GL sums (blocks of b) and loop unrolling.
 """
 from __future__ import annotations
 
@@ -53,7 +56,10 @@ def main(argv=None):
     ap.add_argument("--horizons", type=float, nargs="+", default=[1.0, 5.0, 10.0])
     ap.add_argument("--checkpoint", type=int, nargs="+", default=[0, 100])
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--backends", nargs="+", default=["native", "ffi"], choices=["native", "ffi"])
+    ap.add_argument("--backends", nargs="+", default=["native", "ffi"], choices=["native", "ffi", "pallas"])
+    ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
+    ap.add_argument("--gl-block", type=int, default=0)
+    ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--json")
     args = ap.parse_args(argv)
 
@@ -77,6 +83,7 @@ def main(argv=None):
     for be, T, B in ((be, T, B) for be in backends for T in args.horizons for B in args.checkpoint):
         cfg = C.validate_tuning({"scenario": {"duration": T, "backend": be}, "train": {"seeds": args.seeds, "checkpoint_every": B}})
         sc = L.make_scenario(cfg)
+        sc = sc._replace(loop=sc.loop._replace(integrator=args.integrator, unroll=args.unroll), options=sc.options._replace(gl_block=args.gl_block))
         theta = L.to_theta(base, cfg["train"]["tune"], True)
         plants, keys, _ = L.draw(jax.random.PRNGKey(0), args.seeds, sc)
         phi = jnp.asarray(0.1)
@@ -93,7 +100,7 @@ def main(argv=None):
         t_f = _time(cf, theta, plants, keys, reps=args.reps)
         t_g = _time(cg, theta, plants, keys, reps=args.reps)
         peak = dev.memory_stats().get("peak_bytes_in_use") if dev.platform == "gpu" else None
-        row = {"backend": be, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds, "compile_forward_s": t_cf,
+        row = {"backend": be, "integrator": args.integrator, "gl_block": args.gl_block, "unroll": args.unroll, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds, "compile_forward_s": t_cf,
                "compile_value_and_grad_s": t_cg, "forward_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
                "forward_program_bytes": _mem(cf), "value_and_grad_program_bytes": _mem(cg), "gpu_peak_bytes_in_use": peak}
         rows.append(row)
