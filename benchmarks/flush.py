@@ -38,7 +38,7 @@ def forms(stp):
 
     def tail(st, Y):
         b = st.rbuf.shape[-1]
-        return jnp.fft.irfft(Y, n=2 * b, axis=-1)[..., b - 1 : 2 * b - 1].astype(st.far.dtype)
+        return jnp.swapaxes(jnp.fft.irfft(Y, n=2 * b, axis=-1)[..., b - 1 : 2 * b - 1], -1, -2).astype(st.far.dtype)
 
     def head(st):
         b = st.rbuf.shape[-1]

@@ -223,7 +223,8 @@ class GLBlocks(NamedTuple):
 
     rbuf: jax.Array  # S + (b,): this block's samples, newest-first: rbuf[..., b-1-i] holds position i
     fdl: jax.Array  # S + (P, b+1) complex (or packed S + (P, 2, b)): rfft (size 2b) of the P blocks before this one, block j in slot j mod P
-    far: jax.Array  # S + (n, b): the far part of each order's sum at each position of this block
+    far: jax.Array  # S + (b, n): the far part of each order's sum at each position of this block (position-major:
+    # a step reads its n numbers together -- one 16-byte piece per component, not n strided numbers)
     count: jax.Array  # () int32: samples pushed so far
     spec: jax.Array  # S' + (n, P, b+1) complex (or packed S' + (n, P, 2, b)), constant: rfft of each order's weight segments
     near: jax.Array  # S' + (n, 2b-1), constant: near[..., m] = h^-mu w_{m-b+1} for m-b+1 >= 1, else 0
@@ -258,7 +259,7 @@ def gl_block_init(shape, orders, h, L: int, b: int, dtype=jnp.float64, packed: b
     return GLBlocks(
         rbuf=jnp.zeros(S + (b,), dtype),
         fdl=jnp.zeros(S + (P,) + spec.shape[-2 if packed else -1:], spec.dtype),
-        far=jnp.zeros(S + (n, b), dtype),
+        far=jnp.zeros(S + (b, n), dtype),
         count=jnp.zeros((), jnp.int32),
         spec=spec,
         near=near,
@@ -271,7 +272,7 @@ def gl_block_past(state: GLBlocks):
     b = state.rbuf.shape[-1]
     i = state.count % b
     near = jax.lax.dynamic_slice_in_dim(state.near, i, b, axis=-1)  # S' + (n, b): lag i - position
-    far = jax.lax.dynamic_index_in_dim(state.far, i, axis=-1, keepdims=False)
+    far = jax.lax.dynamic_index_in_dim(state.far, i, axis=-2, keepdims=False)
     # a dot, not a multiply-and-sum: on an H200 (benchmarks/profile.py, batch 4096 / 65 536) the sum
     # became two reduce kernels per step and the loop 13 % / 29 % slower than with the dot's GEMM kernel
     return far + _einsum("...nb,...b->...n", near, state.rbuf)
@@ -309,7 +310,7 @@ def gl_block_flush(state: GLBlocks) -> GLBlocks:
         # the whole delay line each flush to get it (benchmarks/kernels.py); the sum reads it once
         Y = jnp.sum(spec * fdl[..., None, :, :], axis=-2)
     far = jnp.fft.irfft(Y, n=2 * b, axis=-1)[..., b - 1 : 2 * b - 1].astype(state.far.dtype)
-    return state._replace(fdl=fdl, far=far)
+    return state._replace(fdl=fdl, far=jnp.swapaxes(far, -1, -2))
 
 
 # ---- blocked exact scheme --------------------------------------------------------------------

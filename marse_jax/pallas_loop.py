@@ -158,7 +158,7 @@ def _kernel_fn(statics, plant_key, nominal_key, b, names):
             x[k] = [col("ref", m, j) for j in range(N_JOINTS)]
         x["coef"] = [[col("coef", m, j) for j in range(N_JOINTS)] for m in range(len(COEFS))]
         rb, far, near = ins[idx["rbuf"]], ins[idx["far"]], ins[idx["near"]]
-        # fractional.gl_block_past: far[j, o, i] + sum_m near[j, o, i + m] rbuf[j, m]
+        # fractional.gl_block_past: far[j, i, o] + sum_m near[j, o, i + m] rbuf[j, m]
         if statics["near"] == "tile":  # per joint one (block, b) tile of the block's samples, 4 reductions
             past = []
             for j in range(N_JOINTS):
@@ -166,7 +166,7 @@ def _kernel_fn(statics, plant_key, nominal_key, b, names):
                 row = []
                 for o in range(4):
                     w = near[:, pl.ds((j * 4 + o) * 2 * b + i, b)]  # (1 or block, b)
-                    row.append(far[:, (j * 4 + o) * b + i] + jnp.sum(tile * w, axis=1))
+                    row.append(far[:, (j * b + i) * 4 + o] + jnp.sum(tile * w, axis=1))
                 past.append(row)
         else:  # "loop": over the block's filled slots m = b - i .. b - 1 (lags >= 1), 28 accumulators
             def acc(m, sums):
@@ -176,7 +176,7 @@ def _kernel_fn(statics, plant_key, nominal_key, b, names):
                     out += [sums[j * 4 + o] + near[:, (j * 4 + o) * 2 * b + i + m] * xm for o in range(4)]
                 return out
 
-            flat = jax.lax.fori_loop(b - i, b, acc, [far[:, (j * 4 + o) * b + i] for j in range(N_JOINTS) for o in range(4)])
+            flat = jax.lax.fori_loop(b - i, b, acc, [far[:, (j * b + i) * 4 + o] for j in range(N_JOINTS) for o in range(4)])
             past = [flat[4 * j:4 * j + 4] for j in range(N_JOINTS)]
         x["past"] = past
         if P is not None:
