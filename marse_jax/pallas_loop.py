@@ -23,7 +23,8 @@ functions, eq 8's two readings, shared or separate surface order, nominal fricti
 Parameters of the plant and of the nominal model are compiled in when concrete, kernel operands
 (one set per arm, or shared) when traced; gains are always operands (shared by the batch, or one
 set per arm). Reverse mode: a ``custom_vjp`` whose backward pass is the VJP of the XLA control
-period (so gradients are those of the native loop; only the forward pass is fused). Off a GPU the
+period with the Pallas plant's kernels for the plant and the model term (whose own reverse mode is
+their adjoint kernels): gradients of the native loop, only the forward pass fused. Off a GPU the
 kernel runs in Pallas' interpreter (correct and slow: for tests).
 """
 from __future__ import annotations
@@ -305,10 +306,11 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         gl1 = GLBlocks(rbuf1.reshape(gl.rbuf.shape), gl.fdl, gl.far, gl.count + 1, gl.spec, gl.near)
         return q1, v1, y1, st._replace(gl=gl1, integral=integ1), u, s
 
-    def xla(*a):
+    def xla(*a):  # the backward pass: the control period in XLA with the plant and model terms as the
+        # Pallas plant's kernels, whose reverse mode is their adjoint kernels (pallas_plant.ADJOINT)
         from .loop import _control_period
 
-        return _control_period(*a[:2], controller, *a[2:], cfg, options)
+        return _control_period(*a[:2], controller, *a[2:], cfg, options, None, "pallas")
 
     def fwd(*a):
         return fused(*a), a

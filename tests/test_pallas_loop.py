@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import marse_jax as mj
-from marse_jax import pallas_loop
+from marse_jax import pallas_loop, pallas_plant
 from marse_jax.references import hand_to_mouth
 
 
@@ -99,6 +99,14 @@ def test_fused_kernel_lowers_for_a_gpu(monkeypatch):
             calls = [line for line in text.splitlines() if "xla.gpu.triton" in line]
             assert len(calls) == 1, f"expected one kernel, found {len(calls)}"
             assert "output_operand_aliases" in calls[0]
+        # reverse mode lowers too: the backward pass is the XLA control period with the Pallas plant's
+        # kernels and their adjoint kernels (besides the fused kernel and the flush's sum); Euler: the
+        # same ops as RK4's adjoint, a quarter of the code to lower
+        monkeypatch.setattr(pallas_plant, "_interpret", lambda interpret: False)
+        cfg_e = cfg._replace(integrator="euler")
+        loss = lambda g: jnp.mean(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg_e, options=opts, backend="fused").e)(keys) ** 2)
+        text = jax.jit(jax.grad(loss)).trace(g).lower(lowering_platforms=("cuda",)).as_text()
+        assert sum("xla.gpu.triton" in line for line in text.splitlines()) >= 5
 
 
 def test_fused_refuses_what_it_cannot_run():
