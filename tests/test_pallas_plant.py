@@ -79,8 +79,10 @@ def test_equals_the_xla_step(method, smooth):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
 
 
-@pytest.mark.parametrize("method, adjoint", [("euler", "kernel"), ("rk4", "xla"),
-                                             pytest.param("rk4", "kernel", marks=pytest.mark.slow)])  # (its interpreter: 90 s)
+# RK4 slow: the kernel form's interpreter takes 90 s; the XLA form (35 s) adds little, the forward
+# kernel being held to the XLA step (test_equals_the_xla_step) whose VJP is autodiff of plant.step
+@pytest.mark.parametrize("method, adjoint", [("euler", "kernel"), pytest.param("rk4", "xla", marks=pytest.mark.slow),
+                                             pytest.param("rk4", "kernel", marks=pytest.mark.slow)])
 def test_gradient_matches_finite_differences(method, adjoint, monkeypatch):
     """Reverse mode -- the adjoint kernel (pallas_plant.ADJOINT = "kernel": the VJP of the kernel's
     code as one kernel) or the XLA form's VJP -- against central differences of the kernel itself,
