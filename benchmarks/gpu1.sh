@@ -5,10 +5,7 @@
 # results/bench/pallas_plant_h100.json, suite_h100_rk4_b64.json, suite_h100_euler_b64.json.
 # Each command has its own time limit so that a slow one leaves the others their time; the suite
 # writes its JSON after every row. Outputs under $OUT (or ./gpu_out).
-source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
-OUT=${OUT:-gpu_out}; mkdir -p $OUT
-nvidia-smi --query-gpu=name,memory.total --format=csv
-t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -30; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
+source benchmarks/gpu_common.sh
 t 90 python benchmarks/pallas_plant.py --batch 262144 --steps 64 --json $OUT/pallas_plant_rk4.json
 t 220 python benchmarks/suite.py --batches 65536 262144 --skip ours-mjx numpy mujoco --gl-block 64 --json $OUT/suite_rk4_b64.json
 t 220 python benchmarks/suite.py --batches 65536 262144 --skip ours-mjx numpy mujoco --gl-block 64 --integrator euler --json $OUT/suite_euler_b64.json

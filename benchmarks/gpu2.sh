@@ -3,9 +3,7 @@
 # 1 s, native and pallas in float32 against native float64: results/bench/pallas_closed_loop_h200.json),
 # and the pallas closed loop at smaller batches beside MJX-PD and MuJoCo C on the host's threads
 # (suite_h100_rk4_b64_sweep.json).
-source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
-OUT=${OUT:-gpu_out}; mkdir -p $OUT
-t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -30; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
+source benchmarks/gpu_common.sh
 t 150 python benchmarks/pallas_plant.py --batch 4096 262144 --steps 64 --closed-loop 1024 --json $OUT/pallas_plant_closed_loop.json
 t 250 python benchmarks/suite.py --batches 1 1024 16384 --skip ours ours-mjx numpy --gl-block 64 --json $OUT/suite_rk4_b64_sweep.json
 # Where the Euler loop with the Pallas plant spends its bytes (issue 6's open Euler-vs-MJX target):

@@ -7,10 +7,7 @@
 #  3. the fused kernel, Euler, same batches (suite_euler_fused.json);
 #  4. the fused kernel's program shapes and near-product forms at 65 536 (fused_sweep.json);
 #  5. float32 accuracy of native / pallas / fused against float64 (closed_loop_fused.json).
-source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
-OUT=${OUT:-gpu_out}; mkdir -p $OUT
-nvidia-smi --query-gpu=name,memory.total --format=csv
-t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -30; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
+source benchmarks/gpu_common.sh
 t 80 python benchmarks/kernels.py --batch 262144 --integrator euler --backend pallas --json $OUT/kernels_euler_pallas.json
 t 100 python benchmarks/suite.py --batches 65536 262144 --skip ours ours-mjx ours-fused numpy mujoco --gl-block 64 --integrator euler --json $OUT/suite_euler_pallas.json
 t 170 python benchmarks/suite.py --batches 65536 262144 --skip ours ours-mjx ours-pallas mjx numpy mujoco --gl-block 64 --integrator euler --json $OUT/suite_euler_fused.json

@@ -1,10 +1,7 @@
 # Where the GPU closed loop's time goes, measured kernel by kernel (benchmarks/profile.py), and the
 # Euler rows of the suite after the multiply-and-sum flush: `bash benchmarks/gpu4.sh` from the
 # repository root, .wheels carried; outputs under $OUT (or ./gpu_out).
-source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
-OUT=${OUT:-gpu_out}; mkdir -p $OUT
-nvidia-smi --query-gpu=name,memory.total --format=csv
-t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -${TAIL:-40}; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
+TAIL_DEFAULT=40; source benchmarks/gpu_common.sh
 t 60 python benchmarks/profile.py --batch 65536 --backend pallas --json $OUT/profile_euler_pallas.json --hlo $OUT/hlo_euler_pallas.txt
 t 120 python benchmarks/profile.py --batch 65536 --backend fused --json $OUT/profile_euler_fused.json --hlo $OUT/hlo_euler_fused.txt
 t 60 python benchmarks/profile.py --batch 65536 --backend native --json $OUT/profile_euler_native.json --hlo $OUT/hlo_euler_native.txt

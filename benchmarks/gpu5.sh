@@ -1,10 +1,7 @@
 # The flush's forms (benchmarks/flush.py), the Pallas loop at 4096 profiled with and without an
 # unrolled step loop, and the Euler rows Pallas plant vs MJX-PD at 4096 / 16384 / 65536:
 # `bash benchmarks/gpu5.sh` from the repository root, .wheels carried; outputs under $OUT.
-source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
-OUT=${OUT:-gpu_out}; mkdir -p $OUT
-nvidia-smi --query-gpu=name,memory.total --format=csv
-t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -${TAIL:-24}; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
+TAIL_DEFAULT=24; source benchmarks/gpu_common.sh
 t 60 python benchmarks/flush.py --batch 65536 --json $OUT/flush_65536.json
 TAIL=10 t 40 python benchmarks/profile.py --batch 4096 --backend pallas --top 8 --json $OUT/profile_euler_pallas_4096.json
 TAIL=10 t 40 python benchmarks/profile.py --batch 4096 --backend pallas --top 8 --unroll 4 --json $OUT/profile_euler_pallas_4096_u4.json

@@ -1,10 +1,7 @@
 # After the packed Pallas flush (pallas_gl) and the batch-sized plant-kernel programs
 # (pallas_plant.auto_block): the flush alone, the loop profiled, and the Euler rows Pallas plant vs
 # MJX-PD (both loops unrolled 4 steps, and not): `bash benchmarks/gpu6.sh`, .wheels carried; outputs under $OUT.
-source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
-OUT=${OUT:-gpu_out}; mkdir -p $OUT
-nvidia-smi --query-gpu=name,memory.total --format=csv
-t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -${TAIL:-24}; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
+TAIL_DEFAULT=24; source benchmarks/gpu_common.sh
 t 40 python benchmarks/flush.py --batch 65536 --only library packed --json $OUT/flush_65536.json
 TAIL=14 t 40 python benchmarks/profile.py --batch 65536 --backend pallas --top 10 --json $OUT/profile_euler_pallas_65536.json
 TAIL=14 t 40 python benchmarks/profile.py --batch 4096 --backend pallas --top 10 --unroll 4 --json $OUT/profile_euler_pallas_4096_u4.json

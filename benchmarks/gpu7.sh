@@ -2,10 +2,7 @@
 # 1024 / 4096 with both loops unrolled 4 steps; RK4), one profile: `bash benchmarks/gpu7.sh`, .wheels
 # carried; the last row unrolls both loops 8 steps. (Its one run so far, at e761ba5, timed the near GL part as a multiply-and-sum, since
 # dropped: slower; not committed.)
-source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
-OUT=${OUT:-gpu_out}; mkdir -p $OUT
-nvidia-smi --query-gpu=name,memory.total --format=csv
-t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -${TAIL:-24}; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
+TAIL_DEFAULT=24; source benchmarks/gpu_common.sh
 t 90 python benchmarks/suite.py --batches 4096 65536 262144 --skip ours ours-mjx ours-fused numpy mujoco --gl-block 64 --integrator euler --json $OUT/suite_euler_b64_packed.json
 t 110 python benchmarks/suite.py --batches 1024 4096 --skip ours ours-mjx ours-fused numpy mujoco --gl-block 64 --integrator euler --unroll 4 --json $OUT/suite_euler_b64_packed_u4.json
 t 130 python benchmarks/suite.py --batches 4096 65536 --skip ours ours-mjx ours-fused numpy mujoco --gl-block 64 --integrator rk4 --json $OUT/suite_rk4_b64_packed.json

@@ -2,9 +2,6 @@
 # replaces): is it the 2D near-product tiles (and Triton layout conversions between them and the
 # 1D per-arm vectors)? The "loop" form has no 2D tiles. `bash benchmarks/gpu9.sh`, .wheels carried.
 # Not run yet; each config compiles ~60 s.
-source benchmarks/device_setup.sh >/dev/null 2>&1; export PYTHONPATH=/tmp/py:.
-OUT=${OUT:-gpu_out}; mkdir -p $OUT
-nvidia-smi --query-gpu=name,memory.total --format=csv
-t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -${TAIL:-24}; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
+TAIL_DEFAULT=24; source benchmarks/gpu_common.sh
 t 330 python benchmarks/fused_sweep.py --batch 65536 --configs 128x4:tile 128x4:loop 32x1:loop 64x2:loop --json $OUT/fused_sweep_65536.json
 t 120 python benchmarks/suite.py --batches 65536 --skip ours ours-mjx ours-fused numpy mujoco mjx --gl-block 64 --integrator euler --json $OUT/suite_euler_pallas_65536.json

@@ -306,7 +306,7 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         gl1 = GLBlocks(rbuf1.reshape(gl.rbuf.shape), gl.fdl, gl.far, gl.count + 1, gl.spec, gl.near)
         return q1, v1, y1, st._replace(gl=gl1, integral=integ1), u, s
 
-    def xla(*a):  # the backward pass: the control period in XLA with the plant and model terms as the
+    def period(*a):  # the backward pass: the control period in XLA with the plant and model terms as the
         # Pallas plant's kernels, whose reverse mode is their adjoint kernels (pallas_plant.ADJOINT)
         from .loop import _control_period
 
@@ -316,7 +316,7 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         return fused(*a), a
 
     def bwd(res, g):
-        return jax.vjp(xla, *res)[1](g)
+        return jax.vjp(period, *res)[1](g)
 
     fused.defvjp(fwd, bwd)
     return fused(plant_params, nominal, gains, st, q, v, y, r, rd, rdd, E)
