@@ -53,6 +53,11 @@ def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_te
         ("[scenario]\nbody_mass = [110.0, 50.0]\n", "scenario.body_mass"),
         ("[scenario]\nbackend = \"cuda\"\n", "scenario.backend"),
         ("[scenario]\nbackend = \"pallas\"\nmode = \"continuous\"\n", "scenario.backend"),
+        ("[scenario]\nintegrator = \"midpoint\"\n", "scenario.integrator"),
+        ("[scenario]\nintegrator = \"euler\"\nmode = \"continuous\"\n", "scenario.integrator"),
+        ("[scenario]\ngl_block = -1\n", "scenario.gl_block"),
+        ("[scenario]\ngl_block = 2.5\n", "scenario.gl_block"),
+        ("[scenario]\nunroll = 0\n", "scenario.unroll"),
     ],
 )
 def test_bad_tuning_config_names_the_key(cfg_text, key):
@@ -61,7 +66,8 @@ def test_bad_tuning_config_names_the_key(cfg_text, key):
 
 
 def test_shipped_configs_are_valid():
-    C.validate_tuning(C.load_toml(os.path.join(ROOT, "configs", "default.toml")))
+    for name in ("default.toml", "gpu.toml"):
+        C.validate_tuning(C.load_toml(os.path.join(ROOT, "configs", name)))
     for name in ("paper.toml", "tune_init.toml"):
         ctrl, table = C.load_gain_file(os.path.join(ROOT, "configs", name))
         assert ctrl == "NCFPIDSMC" and set(table) >= set(C.GAIN_KEYS)
@@ -75,3 +81,17 @@ def test_gain_file_round_trip(tmp_path):
     assert ctrl == "NCFPIDSMC"
     assert back["kp"] == [1.0, 2, 3, 4, 5, 6, 7] and back["mu"] == 0.7
     assert [p for p in os.listdir(tmp_path) if p.startswith(".")] == []
+
+
+def test_scenario_keys_reach_the_rollout():
+    """scenario.integrator, gl_block and unroll set the loop and the controller's options (the
+    report's continuous-mode evaluation keeps its own implicit step)."""
+    from tuning import loss as L
+
+    cfg = C.validate_tuning({"scenario": {"integrator": "euler", "gl_block": 64, "unroll": 4}})
+    sc = L.make_scenario(cfg)
+    assert (sc.loop.integrator, sc.loop.unroll, sc.options.gl_block) == ("euler", 4, 64)
+    sc = L.make_scenario(cfg, mode="continuous")
+    assert (sc.loop.mode, sc.loop.integrator, sc.options.gl_block) == ("continuous", "rk4", 64)
+    sc = L.make_scenario(C.validate_tuning({}))
+    assert (sc.loop.integrator, sc.loop.unroll, sc.options.gl_block) == ("rk4", 1, 0)

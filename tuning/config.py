@@ -29,7 +29,7 @@ DEFAULTS = {
         "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 1.0, "mode": "sampled",
         "control_rate": 1000.0, "substeps": 2, "disturbance_sigma": 0.5, "memory_s": 0.25,
         "nominal_body_mass": 75.0, "body_mass": [50.0, 110.0], "friction_scale": [0.5, 1.5],
-        "backend": "auto",
+        "backend": "auto", "integrator": "rk4", "gl_block": 0, "unroll": 1,
     },
     "loss": {
         "ise_weight": 1.0, "effort_weight": 1e-4, "chattering_weight": 1e-4, "workspace_weight": 100.0,
@@ -95,6 +95,13 @@ def validate_tuning(cfg: dict) -> dict:
         _fail("scenario.backend", f"unknown backend {s['backend']!r}", "use 'auto', 'native', 'ffi' or 'pallas'")
     if s["backend"] in ("ffi", "pallas") and s["mode"] != "sampled":
         _fail("scenario.backend", f"'{s['backend']}' compiles the sampled-data loop's model", "use mode = 'sampled', or backend 'auto' / 'native'")
+    if s["integrator"] not in ("rk4", "euler"):
+        _fail("scenario.integrator", f"unknown integrator {s['integrator']!r}", "use 'rk4' or 'euler' (semi-implicit), the sampled mode's plant step")
+    if s["integrator"] != "rk4" and s["mode"] != "sampled":
+        _fail("scenario.integrator", f"{s['integrator']!r} steps the sampled mode's plant; the continuous mode has its own implicit step",
+              "use mode = 'sampled', or integrator = 'rk4'")
+    s["gl_block"] = _number("scenario.gl_block", s["gl_block"], lo=0, hi=4096, integer=True)
+    s["unroll"] = _number("scenario.unroll", s["unroll"], lo=1, hi=64, integer=True)
     s["duration"] = _number("scenario.duration", s["duration"], lo=0.0, hi=60.0, lo_open=True)
     s["control_rate"] = _number("scenario.control_rate", s["control_rate"], lo=10.0, hi=1e5)
     s["substeps"] = _number("scenario.substeps", s["substeps"], lo=1, hi=100, integer=True)

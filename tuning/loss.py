@@ -53,11 +53,12 @@ def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
         robot = robot._replace(torque_limit=jnp.full(7, jnp.inf), backlash=jnp.zeros(7))
     h = 1.0 / s["control_rate"]
     loop = mj.LoopConfig(mode=mode, h=h, substeps=s["substeps"], disturbance_sigma=s["disturbance_sigma"],
-                         checkpoint_every=t["checkpoint_every"])
+                         checkpoint_every=t["checkpoint_every"], integrator=s["integrator"] if mode == "sampled" else "rk4",
+                         unroll=s["unroll"])
     ref = RF.hand_to_mouth() if s["reference"] == "hand_to_mouth" else RF.sine()
     return Scenario(
         controller=mj.get_controller(s["controller"]), reference=ref, duration=s["duration"], loop=loop,
-        options=ControlOptions(memory_s=s["memory_s"]), robot=robot,
+        options=ControlOptions(memory_s=s["memory_s"], gl_block=s["gl_block"]), robot=robot,
         nominal=mj.add_human_arm(robot, s["nominal_body_mass"]),
         body_mass=tuple(s["body_mass"]), friction_scale=tuple(s["friction_scale"]),
         weights=(l["ise_weight"], l["effort_weight"], l["chattering_weight"], l["workspace_weight"]),
