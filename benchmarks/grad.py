@@ -1,7 +1,8 @@
 """value_and_grad of the tuning loss against its forward pass, and peak memory (issue 5).
 
     python benchmarks/grad.py [--seeds 1] [--horizons 1 5 10] [--checkpoint 0 100] [--backends native ffi pallas]
-                              [--integrator rk4] [--gl-block 0] [--unroll 1] [--json FILE]
+                              [--integrator rk4] [--substeps 2] [--gl-block 0] [--unroll 1]
+                              [--adjoint kernel|xla] [--compile-only] [--json FILE]
 
 For each horizon (s, at the default scenario's 1 kHz sampled loop, 2 RK4 substeps) and each
 rematerialisation block (0 = none): compile time and run time of the forward batch loss and of
@@ -11,7 +12,9 @@ on a GPU, the allocator's peak_bytes_in_use. Each row for each rollout backend: 
 model compiled by XLA) and "ffi" (the model compiled from C++ with its adjoint, CPU only; left out
 where it does not run), and "pallas" (the plant and the model term as Pallas kernels, their reverse
 mode as adjoint kernels: GPU; in Pallas' interpreter elsewhere). ``--integrator``, ``--gl-block``
-and ``--unroll`` change the scenario's plant integrator, GL sums (blocks of b) and loop unrolling.
+and ``--unroll`` change the scenario's plant integrator, GL sums (blocks of b) and loop unrolling;
+``--adjoint`` the Pallas kernels' reverse mode (``pallas_plant.ADJOINT``); ``--compile-only``
+reports the compile times alone.
 """
 from __future__ import annotations
 
@@ -60,6 +63,9 @@ def main(argv=None):
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
     ap.add_argument("--gl-block", type=int, default=0)
     ap.add_argument("--unroll", type=int, default=1)
+    ap.add_argument("--adjoint", choices=["kernel", "xla"], help="pallas_plant.ADJOINT: the Pallas kernels' reverse mode")
+    ap.add_argument("--substeps", type=int, help="plant steps per control period (default: the scenario's 2)")
+    ap.add_argument("--compile-only", action="store_true", help="compile times only (no runs)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
 
@@ -71,7 +77,11 @@ def main(argv=None):
     from tuning import config as C
     from tuning import loss as L
 
+    from marse_jax import pallas_plant
     from marse_jax.ffi_plant import available
+
+    if args.adjoint:
+        pallas_plant.ADJOINT = args.adjoint
 
     dev = jax.devices()[0]
     backends = [b for b in args.backends if b != "ffi" or available()[0]]
@@ -83,7 +93,8 @@ def main(argv=None):
     for be, T, B in ((be, T, B) for be in backends for T in args.horizons for B in args.checkpoint):
         cfg = C.validate_tuning({"scenario": {"duration": T, "backend": be}, "train": {"seeds": args.seeds, "checkpoint_every": B}})
         sc = L.make_scenario(cfg)
-        sc = sc._replace(loop=sc.loop._replace(integrator=args.integrator, unroll=args.unroll), options=sc.options._replace(gl_block=args.gl_block))
+        sc = sc._replace(loop=sc.loop._replace(integrator=args.integrator, unroll=args.unroll, substeps=args.substeps or sc.loop.substeps),
+                         options=sc.options._replace(gl_block=args.gl_block))
         theta = L.to_theta(base, cfg["train"]["tune"], True)
         plants, keys, _ = L.draw(jax.random.PRNGKey(0), args.seeds, sc)
         phi = jnp.asarray(0.1)
@@ -95,12 +106,18 @@ def main(argv=None):
         t = time.perf_counter()
         cg = jax.jit(vg).lower(theta, plants, keys).compile()
         t_cg = time.perf_counter() - t
+        if args.compile_only:
+            print(f"{be:>7} {T:6.1f} {B:6d} {t_cf:9.1f} {t_cg:8.1f}  (compile only, adjoint {pallas_plant.ADJOINT})", flush=True)
+            rows.append({"backend": be, "adjoint": pallas_plant.ADJOINT, "integrator": args.integrator, "gl_block": args.gl_block,
+                         "unroll": args.unroll, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds,
+                         "compile_forward_s": t_cf, "compile_value_and_grad_s": t_cg})
+            continue
         if dev.platform == "gpu":
             dev.memory_stats()  # peak since process start; measured after the runs below
         t_f = _time(cf, theta, plants, keys, reps=args.reps)
         t_g = _time(cg, theta, plants, keys, reps=args.reps)
         peak = dev.memory_stats().get("peak_bytes_in_use") if dev.platform == "gpu" else None
-        row = {"backend": be, "integrator": args.integrator, "gl_block": args.gl_block, "unroll": args.unroll, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds, "compile_forward_s": t_cf,
+        row = {"backend": be, "adjoint": pallas_plant.ADJOINT, "integrator": args.integrator, "gl_block": args.gl_block, "unroll": args.unroll, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds, "compile_forward_s": t_cf,
                "compile_value_and_grad_s": t_cg, "forward_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
                "forward_program_bytes": _mem(cf), "value_and_grad_program_bytes": _mem(cg), "gpu_peak_bytes_in_use": peak}
         rows.append(row)
