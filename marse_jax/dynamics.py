@@ -202,7 +202,12 @@ def _mass_matrix_entries(links):
 
 def _cholesky_solve(M, b):
     """Solve M x = b for SPD M (nested lists of scalars) by an unrolled Cholesky factorisation."""
-    n = len(b)
+    return _cholesky_solve_factored(_cholesky_factor(M), b)
+
+
+def _cholesky_factor(M):
+    """L with M = L L^T (nested lists, None above the diagonal), unrolled."""
+    n = len(M)
     L = [[None] * n for _ in range(n)]
     for j in range(n):
         s = M[j][j] - _sum([L[j][k] * L[j][k] for k in range(j)])
@@ -210,6 +215,12 @@ def _cholesky_solve(M, b):
         inv = 1.0 / L[j][j]
         for i in range(j + 1, n):
             L[i][j] = (M[i][j] - _sum([L[i][k] * L[j][k] for k in range(j)])) * inv
+    return L
+
+
+def _cholesky_solve_factored(L, b):
+    """Solve L L^T x = b by the two triangular solves."""
+    n = len(b)
     y = [None] * n
     for i in range(n):
         y[i] = (b[i] - _sum([L[i][k] * y[k] for k in range(i)])) / L[i][i]

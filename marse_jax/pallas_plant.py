@@ -19,9 +19,14 @@ batched, nested vmaps too) a ``custom_vmap`` rule hands the whole batch to one k
 Reverse mode: a ``custom_vjp`` whose backward pass is one *adjoint kernel* per call: ``jax.vjp`` of
 the kernel's own code traced on the (block,) vectors inside a second kernel (the forward pass
 recomputed in registers, then transposed; RK4's stages written out, since a loop's VJP inside a
-kernel would stack its residuals) -- or, with ``ADJOINT = "xla"``, the VJP of the XLA form (on a GPU
-hundreds of XLA kernels per step). Both give the gradients of :mod:`marse_jax.plant` (tested against
-finite differences).
+kernel would stack its residuals; each acceleration's adjoint by the implicit function theorem,
+:func:`_acceleration_rev`, instead of the transposed mass matrix and Cholesky factorisation; only
+the cotangents of inputs that carry a derivative, by symbolic zeros) -- or, with ``ADJOINT = "xla"``,
+the VJP of the XLA form (on a GPU hundreds of XLA kernels per step). Both give the gradients of
+:mod:`marse_jax.plant` (tested against finite differences). The step's adjoint kernel, lowered for
+CUDA in float64 with drawn (traced) parameters as in tuning, is 326 kB of Triton IR against the
+forward kernel's 202 kB (570 kB when it transposed the whole code and gave every parameter's
+cotangent; configs/gpu.toml's value_and_grad then compiled for more than 300 s on an H100).
 
 Parameters: when every field the step reads is concrete (closed over), they are compiled into
 the kernel as constants (the form ``benchmarks/suite.py`` times); when any is traced
@@ -144,21 +149,74 @@ def _acceleration(arm: _Arm, q, v, f, smooth):
     return D._cholesky_solve(D._mass_matrix_entries(links), rhs)
 
 
-def _integrate(arm: _Arm, q, v, f, h, method, smooth, unrolled=False):
+def _acceleration_rev(make_arm, smooth):
+    """:func:`_acceleration` as a function of (rows, q, v, f) -- ``make_arm(rows)`` the parameters --
+    whose reverse mode is the implicit-function adjoint instead of the transpose of its code: with
+    M(q) a + b(q, v) + F(v) = f (eq 3), lambda = M^-1 a_bar (one more Cholesky solve), f_bar = lambda
+    and (rows, q, v)_bar = -(d/d(rows, q, v) [M a + b + F])^T lambda at the computed a, i.e. the
+    VJP of one Newton-Euler pass with the acceleration held (what dynamics.forward_dynamics's
+    custom VJP does in XLA), the forward pass's Cholesky factor reused. Inside an adjoint kernel
+    this replaces the transposes of the mass matrix and of the factorisation."""
+
+    @jax.custom_vjp
+    def acc(rows, q, v, f):
+        return _acceleration(make_arm(rows), q, v, f, smooth)
+
+    from jax.custom_derivatives import SymbolicZero
+
+    def fwd(rows, q, v, f):
+        # (symbolic zeros: the parameters' cotangent is computed only when they carry a derivative)
+        val = lambda t: jax.tree.map(lambda x: x.value, t)
+        rows_perturbed = any(x.perturbed for x in jax.tree.leaves(rows))
+        rows, q, v, f = val(rows), val(q), val(v), val(f)
+        # _acceleration's arithmetic (not acc: its primitive has no Triton lowering), the Cholesky
+        # factor kept for the backward solve
+        arm = make_arm(rows)
+        links = _links(arm, q)
+        b, fr = D._newton_euler(links, v, None, arm.g), _friction(arm, v, smooth)
+        L = D._cholesky_factor(D._mass_matrix_entries(links))
+        a = D._cholesky_solve_factored(L, [(f[j] - fr[j]) - b[j] for j in range(N_JOINTS)])
+        return a, (rows, q, v, a, L, () if rows_perturbed else None)
+
+    def bwd(res, a_bar):
+        rows, q, v, a, L, flag = res
+        a_bar = [jnp.zeros(z.shape, z.dtype) if isinstance(z, SymbolicZero) else z for z in a_bar]
+        lam = D._cholesky_solve_factored(L, a_bar)
+
+        def residual(q, v, rows=rows):
+            arm = make_arm(rows)
+            tau, fr = D._newton_euler(_links(arm, q), v, a, arm.g), _friction(arm, v, smooth)
+            return [tau[j] + fr[j] for j in range(N_JOINTS)]
+
+        neg = lambda t: jax.tree.map(jnp.negative, t)
+        if flag is None:
+            qb, vb = jax.vjp(residual, q, v)[1](lam)
+            return None, neg(qb), neg(vb), lam
+        qb, vb, rb = jax.vjp(residual, q, v, rows)[1](lam)
+        return neg(rb), neg(qb), neg(vb), lam
+
+    acc.defvjp(fwd, bwd, symbolic_zeros=True)
+    return acc
+
+
+def _integrate(arm: _Arm, q, v, f, h, method, smooth, unrolled=False, accel=None):
     """plant.step's arithmetic on lists of vectors: semi-implicit Euler, or RK4 with its four
     stages as a loop inside the kernel (one copy of the dynamics: a quarter of the code for
     Triton to compile), or written out four times (``unrolled``: straight-line code, which reverse
-    mode can go through inside a kernel; a loop's VJP would stack its residuals)."""
+    mode can go through inside a kernel; a loop's VJP would stack its residuals). ``accel(q, v)``:
+    the acceleration at the held f (default :func:`_acceleration`; the adjoint kernel's
+    :func:`_acceleration_rev`)."""
     n = range(N_JOINTS)
+    accel = accel or (lambda q, v: _acceleration(arm, q, v, f, smooth))
     if method == "euler":
-        a = _acceleration(arm, q, v, f, smooth)
+        a = accel(q, v)
         v1 = [v[j] + h * a[j] for j in n]
         return [q[j] + h * v1[j] for j in n], v1
     z = [jnp.zeros_like(q[0])] * N_JOINTS
     if unrolled:
         kq, kv, aq, av = z, z, z, z
         for ci, bi in ((0.0, 1 / 6), (0.5, 2 / 6), (0.5, 2 / 6), (1.0, 1 / 6)):
-            kq, kv = [v[j] + ci * h * kv[j] for j in n], _acceleration(arm, [q[j] + ci * h * kq[j] for j in n], [v[j] + ci * h * kv[j] for j in n], f, smooth)
+            kq, kv = [v[j] + ci * h * kv[j] for j in n], accel([q[j] + ci * h * kq[j] for j in n], [v[j] + ci * h * kv[j] for j in n])
             aq, av = [aq[j] + bi * kq[j] for j in n], [av[j] + bi * kv[j] for j in n]
         return [q[j] + h * aq[j] for j in n], [v[j] + h * av[j] for j in n]
 
@@ -170,7 +228,7 @@ def _integrate(arm: _Arm, q, v, f, h, method, smooth, unrolled=False):
         lo, hi = jnp.minimum(fi, 1.0), jnp.maximum(fi - 2.0, 0.0)
         ci, bi = 0.5 * (lo + hi), (1.0 + lo - hi) / 6.0
         nq = [v[j] + ci * h * kv[j] for j in n]
-        nv = _acceleration(arm, [q[j] + ci * h * kq[j] for j in n], nq, f, smooth)
+        nv = accel([q[j] + ci * h * kq[j] for j in n], nq)
         return nq, nv, [aq[j] + bi * nq[j] for j in n], [av[j] + bi * nv[j] for j in n]
 
     _, _, aq, av = jax.lax.fori_loop(0, 4, stage, (z, z, z, z))
@@ -249,11 +307,21 @@ def _constant_params(P, dtype):
 ADJOINT = "kernel"
 
 
-def _adjoint(fn, n_in: int):
-    """(inputs, the outputs' cotangents) -> the inputs' cotangents, for ``fn`` on lists of vectors."""
+def _adjoint(fn, n_in: int, mask=None):
+    """(inputs, the outputs' cotangents) -> the cotangents of the inputs that ``mask`` marks (default
+    all), for ``fn`` on lists of vectors: the others are held constant, so no code computes theirs."""
+    idx = [i for i in range(n_in) if mask is None or mask[i]]
 
     def adj(*xs):
-        return jax.vjp(fn, *xs[:n_in])[1](tuple(xs[n_in:]))
+        ins = list(xs[:n_in])
+
+        def part(*p):
+            full = list(ins)
+            for i, x in zip(idx, p):
+                full[i] = x
+            return fn(*full)
+
+        return jax.vjp(part, *(ins[i] for i in idx))[1](tuple(xs[n_in:]))
 
     return adj
 
@@ -264,18 +332,38 @@ def _kernel_op(fn, back, xla, n_in: int, n_out: int, block: int, interpret: bool
     ``xla`` (the same function in XLA); both return tuples of (..., 7) arrays."""
     if adjoint not in ("kernel", "xla"):
         raise ValueError(f"pallas_plant: adjoint = {adjoint!r}; use 'kernel' or 'xla'")
+    from jax.custom_derivatives import SymbolicZero
+
     fused = _arm_kernel(fn, n_in, n_out, block, interpret)
-    if adjoint == "kernel":
-        adj = _arm_kernel(_adjoint(back, n_in), n_in + n_out, n_in, block, interpret)
-        bwd = lambda res, g: adj(*res, *g)
-    else:
-        bwd = lambda res, g: jax.vjp(xla, *res)[1](tuple(g))
+    kernels = {}  # one adjoint kernel per set of perturbed inputs
+
+    def adjoint_kernel(mask):
+        if mask not in kernels:
+            kernels[mask] = _arm_kernel(_adjoint(back, n_in, mask), n_in + n_out, sum(mask), block, interpret)
+        return kernels[mask]
 
     @jax.custom_vjp
     def op(*xs):
         return fused(*xs)
 
-    op.defvjp(lambda *xs: (op(*xs), xs), bwd)
+    def fwd(*xs):
+        # symbolic zeros: which inputs carry a derivative (in tuning the drawn plant parameters do
+        # not; their cotangents -- 22 of the step's 25 inputs -- are then never computed)
+        vals = tuple(x.value for x in xs)
+        return op(*vals), (vals, tuple(() if x.perturbed else None for x in xs))
+
+    def bwd(res, g):
+        vals, flags = res
+        mask = tuple(f is not None for f in flags)
+        g = tuple(jnp.zeros(z.shape, z.dtype) if isinstance(z, SymbolicZero) else z for z in g)
+        if adjoint == "xla":
+            return jax.vjp(xla, *vals)[1](g)
+        if not any(mask):
+            return (None,) * n_in
+        it = iter(adjoint_kernel(mask)(*vals, *g))
+        return tuple(next(it) if m else None for m in mask)
+
+    op.defvjp(fwd, bwd, symbolic_zeros=True)
     return op
 
 
@@ -286,8 +374,12 @@ def _step_op(key, h: float, method: str, smooth: float, block: int, interpret: b
     P = _unkey(key) if key is not None else None  # NumPy arrays: a jnp array made here would be a tracer of the first caller's trace
     arm = (lambda rows: _Arm.from_operands(rows)) if P is None else (lambda rows: _Arm.from_constants(P))
     fn = lambda q, v, f, *rows: _integrate(arm(rows), q, v, f, h, method, smooth)
-    # the adjoint runs RK4's stages written out: a loop's VJP inside a kernel would stack its residuals
-    back = lambda q, v, f, *rows: _integrate(arm(rows), q, v, f, h, method, smooth, unrolled=True)
+    # the adjoint runs RK4's stages written out (a loop's VJP inside a kernel would stack its
+    # residuals) and the accelerations' implicit-function adjoint
+    acc = _acceleration_rev(lambda rows: arm(list(rows)), smooth)
+
+    def back(q, v, f, *rows):
+        return _integrate(arm(rows), q, v, f, h, method, smooth, unrolled=True, accel=lambda q, v: acc(list(rows), q, v, f))
 
     def xla(q, v, f, *rows):
         p = _params_from(rows, q.dtype) if P is None else _constant_params(P, q.dtype)

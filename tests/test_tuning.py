@@ -246,3 +246,24 @@ def test_loss_and_gradient_sharded_over_4_host_devices_equal_one_device():
     assert out["devices"] == 4 and out["backend"] == "ffi"
     np.testing.assert_allclose(out["four"], out["one"], rtol=1e-9, atol=1e-12)
     assert np.abs(out["one"][1:]).max() > 0  # a gradient, not zeros
+
+
+@pytest.mark.slow  # ~40 s in Pallas' interpreter; the adjoint kernels' FD test (test_pallas_plant) is in the default suite
+def test_loss_gradient_on_the_pallas_kernels_equals_native():
+    """The tuning gradient with the plant and the model term as Pallas kernels (their adjoint
+    kernels; the drawn plants' parameters are operands that carry no derivative, so the adjoint
+    kernel computes the state's cotangents only) equals the XLA loop's, which the test above
+    holds to central differences."""
+    cfg = C.validate_tuning({"scenario": {"duration": 0.02, "substeps": 1, "integrator": "euler"}, "train": {"seeds": 2}})
+    sc = L.make_scenario(cfg)
+    sc = sc._replace(loop=sc.loop._replace(friction_smooth=0.05), q0=jnp.zeros(7))
+    _, table = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))
+    base = mj.make_gains(**table)
+    theta = L.to_theta(base, cfg["train"]["tune"], per_joint=True)
+    plants, keys, _ = L.draw(jax.random.PRNGKey(3), 2, sc)
+    vg = lambda be: jax.jit(jax.value_and_grad(lambda th: L.batch_loss(th, base, plants, keys, jnp.asarray(0.2), sc._replace(backend=be))[0]))(theta)
+    (va, ga), (vb, gb) = vg("native"), vg("pallas")
+    np.testing.assert_allclose(vb, va, rtol=1e-12)
+    for k in theta:
+        np.testing.assert_allclose(gb[k], ga[k], rtol=1e-9, atol=1e-12 * float(jnp.abs(ga[k]).max()), err_msg=k)
+        assert float(jnp.abs(ga[k]).max()) > 0, k
