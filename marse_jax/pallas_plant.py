@@ -42,6 +42,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from . import dynamics as D
 from . import plant
@@ -142,11 +143,17 @@ def _friction(arm: _Arm, v, smooth):
 
 def _acceleration(arm: _Arm, q, v, f, smooth):
     """qdd = M^-1 (f - F(v) - C v - G) (eq 3) for lists of (block,) vectors; f = tau - E."""
+    return _acceleration_factored(arm, q, v, f, smooth)[0]
+
+
+def _acceleration_factored(arm: _Arm, q, v, f, smooth):
+    """(qdd, L): :func:`_acceleration` and the Cholesky factor of M(q) it solved with."""
     links = _links(arm, q)
     b = D._newton_euler(links, v, None, arm.g)
     fr = _friction(arm, v, smooth)
     rhs = [(f[j] - fr[j]) - b[j] for j in range(N_JOINTS)]
-    return D._cholesky_solve(D._mass_matrix_entries(links), rhs)
+    L = D._cholesky_factor(D._mass_matrix_entries(links))
+    return D._cholesky_solve_factored(L, rhs), L
 
 
 def _acceleration_rev(make_arm, smooth):
@@ -162,20 +169,13 @@ def _acceleration_rev(make_arm, smooth):
     def acc(rows, q, v, f):
         return _acceleration(make_arm(rows), q, v, f, smooth)
 
-    from jax.custom_derivatives import SymbolicZero
-
     def fwd(rows, q, v, f):
         # (symbolic zeros: the parameters' cotangent is computed only when they carry a derivative)
         val = lambda t: jax.tree.map(lambda x: x.value, t)
         rows_perturbed = any(x.perturbed for x in jax.tree.leaves(rows))
         rows, q, v, f = val(rows), val(q), val(v), val(f)
-        # _acceleration's arithmetic (not acc: its primitive has no Triton lowering), the Cholesky
-        # factor kept for the backward solve
-        arm = make_arm(rows)
-        links = _links(arm, q)
-        b, fr = D._newton_euler(links, v, None, arm.g), _friction(arm, v, smooth)
-        L = D._cholesky_factor(D._mass_matrix_entries(links))
-        a = D._cholesky_solve_factored(L, [(f[j] - fr[j]) - b[j] for j in range(N_JOINTS)])
+        # the plain code, not acc (its primitive has no Triton lowering); the factor kept for bwd
+        a, L = _acceleration_factored(make_arm(rows), q, v, f, smooth)
         return a, (rows, q, v, a, L, () if rows_perturbed else None)
 
     def bwd(res, a_bar):
@@ -332,8 +332,6 @@ def _kernel_op(fn, back, xla, n_in: int, n_out: int, block: int, interpret: bool
     ``xla`` (the same function in XLA); both return tuples of (..., 7) arrays."""
     if adjoint not in ("kernel", "xla"):
         raise ValueError(f"pallas_plant: adjoint = {adjoint!r}; use 'kernel' or 'xla'")
-    from jax.custom_derivatives import SymbolicZero
-
     fused = _arm_kernel(fn, n_in, n_out, block, interpret)
     kernels = {}  # one adjoint kernel per set of perturbed inputs
 
