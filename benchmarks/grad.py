@@ -91,10 +91,11 @@ def main(argv=None):
     print(f"device {dev.device_kind} ({dev.platform}), {args.seeds} rollouts per batch, float64")
     print(f"{'backend':>7} {'T [s]':>6} {'remat':>6} {'fwd comp':>9} {'vg comp':>8} {'fwd [s]':>8} {'vg [s]':>8} {'ratio':>6} {'fwd MB':>8} {'vg MB':>8} {'peak MB':>8}")
     for be, T, B in ((be, T, B) for be in backends for T in args.horizons for B in args.checkpoint):
-        cfg = C.validate_tuning({"scenario": {"duration": T, "backend": be}, "train": {"seeds": args.seeds, "checkpoint_every": B}})
+        scen = {"duration": T, "backend": be, "integrator": args.integrator, "gl_block": args.gl_block, "unroll": args.unroll}
+        if args.substeps:
+            scen["substeps"] = args.substeps
+        cfg = C.validate_tuning({"scenario": scen, "train": {"seeds": args.seeds, "checkpoint_every": B}})
         sc = L.make_scenario(cfg)
-        sc = sc._replace(loop=sc.loop._replace(integrator=args.integrator, unroll=args.unroll, substeps=args.substeps or sc.loop.substeps),
-                         options=sc.options._replace(gl_block=args.gl_block))
         theta = L.to_theta(base, cfg["train"]["tune"], True)
         plants, keys, _ = L.draw(jax.random.PRNGKey(0), args.seeds, sc)
         phi = jnp.asarray(0.1)
@@ -106,20 +107,20 @@ def main(argv=None):
         t = time.perf_counter()
         cg = jax.jit(vg).lower(theta, plants, keys).compile()
         t_cg = time.perf_counter() - t
+        row = {"backend": be, "adjoint": pallas_plant.ADJOINT, "integrator": args.integrator, "substeps": sc.loop.substeps,
+               "gl_block": args.gl_block, "unroll": args.unroll, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds,
+               "compile_forward_s": t_cf, "compile_value_and_grad_s": t_cg}
         if args.compile_only:
             print(f"{be:>7} {T:6.1f} {B:6d} {t_cf:9.1f} {t_cg:8.1f}  (compile only, adjoint {pallas_plant.ADJOINT})", flush=True)
-            rows.append({"backend": be, "adjoint": pallas_plant.ADJOINT, "integrator": args.integrator, "gl_block": args.gl_block,
-                         "unroll": args.unroll, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds,
-                         "compile_forward_s": t_cf, "compile_value_and_grad_s": t_cg})
+            rows.append(row)
             continue
         if dev.platform == "gpu":
             dev.memory_stats()  # peak since process start; measured after the runs below
         t_f = _time(cf, theta, plants, keys, reps=args.reps)
         t_g = _time(cg, theta, plants, keys, reps=args.reps)
         peak = dev.memory_stats().get("peak_bytes_in_use") if dev.platform == "gpu" else None
-        row = {"backend": be, "adjoint": pallas_plant.ADJOINT, "integrator": args.integrator, "gl_block": args.gl_block, "unroll": args.unroll, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds, "compile_forward_s": t_cf,
-               "compile_value_and_grad_s": t_cg, "forward_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
-               "forward_program_bytes": _mem(cf), "value_and_grad_program_bytes": _mem(cg), "gpu_peak_bytes_in_use": peak}
+        row.update(forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, forward_program_bytes=_mem(cf),
+                   value_and_grad_program_bytes=_mem(cg), gpu_peak_bytes_in_use=peak)
         rows.append(row)
         mb = lambda b: f"{b / 2**20:8.1f}" if b else f"{'-':>8}"
         print(f"{be:>7} {T:6.1f} {B:6d} {t_cf:9.1f} {t_cg:8.1f} {t_f:8.3f} {t_g:8.3f} {t_g / t_f:6.1f} {mb(row['forward_program_bytes'])} "

@@ -33,7 +33,6 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
@@ -50,12 +49,9 @@ def main(argv=None):
         cfg = C.validate_tuning({"scenario": {"duration": args.duration, "integrator": integ, "substeps": sub, "gl_block": b, "backend": "native"}})
         sc = L.make_scenario(cfg)
         plants, keys, _ = L.draw(jax.random.PRNGKey(12345), args.seeds, sc)  # the same draws for every form
-        w_ise, w_u, w_tv, w_ws = sc.weights
-
         def terms(p, k):
             cost, div, tr = L.rollout_cost(gains, p, k, sc, exact_sign=True)
-            return (w_ise * jnp.mean(jnp.sum(tr.e**2, 1)), w_u * jnp.mean(jnp.sum(tr.u**2, 1)),
-                    w_tv * jnp.sum(jnp.abs(jnp.diff(tr.u, axis=0))) / sc.duration, cost, div, mj.compute_metrics(tr)["rmse"])
+            return L.cost_terms(tr, p, sc)[:3] + (cost, div, mj.compute_metrics(tr)["rmse"])
 
         ise, eff, tv, cost, div, rmse = jax.jit(jax.vmap(terms))(plants, keys)
         row = {"integrator": integ, "substeps": sub, "gl_block": b, "ise": float(ise.mean()), "effort": float(eff.mean()),

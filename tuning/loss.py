@@ -124,15 +124,21 @@ def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=Fa
     opts = sc.options._replace(sign="exact") if exact_sign else sc.options._replace(sign="tanh", phi=phi)
     q0 = sc.reference(jnp.asarray(0.0, plant.mass.dtype))[0] if sc.q0 is None else sc.q0
     tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts, q0=q0, backend=sc.backend)
+    ise, effort, tv, ws = cost_terms(tr, plant, sc)
+    cost = jnp.where(tr.diverged, DIVERGED_COST, ise + effort + tv + ws)
+    return cost, tr.diverged, tr
+
+
+def cost_terms(tr, plant, sc: Scenario):
+    """The weighted terms of a rollout's cost (module docstring): tracking ISE, effort, chattering
+    (total variation of u per second), workspace violation."""
     w_ise, w_u, w_tv, w_ws = sc.weights
     ise = jnp.mean(jnp.sum(tr.e**2, axis=1))
     effort = jnp.mean(jnp.sum(tr.u**2, axis=1))
     tv = jnp.sum(jnp.abs(jnp.diff(tr.u, axis=0))) / sc.duration
     over = jnp.maximum(tr.q - plant.q_max, 0.0) ** 2 + jnp.maximum(plant.q_min - tr.q, 0.0) ** 2
     ws = jnp.mean(jnp.sum(over, axis=1))
-    cost = w_ise * ise + w_u * effort + w_tv * tv + w_ws * ws
-    cost = jnp.where(tr.diverged, DIVERGED_COST, cost)
-    return cost, tr.diverged, tr
+    return w_ise * ise, w_u * effort, w_tv * tv, w_ws * ws
 
 
 def aggregate(costs, risk_fraction: float):
