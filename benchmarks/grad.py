@@ -2,7 +2,7 @@
 
     python benchmarks/grad.py [--seeds 1] [--horizons 1 5 10] [--checkpoint 0 100] [--backends native ffi pallas]
                               [--integrator rk4] [--substeps 2] [--gl-block 0] [--unroll 1]
-                              [--adjoint kernel|xla] [--compile-only] [--json FILE]
+                              [--adjoint kernel|xla] [--dtype float64] [--compile-only] [--json FILE]
 
 For each horizon (s, at the default scenario's 1 kHz sampled loop, 2 RK4 substeps) and each
 rematerialisation block (0 = none): compile time and run time of the forward batch loss and of
@@ -13,7 +13,8 @@ model compiled by XLA) and "ffi" (the model compiled from C++ with its adjoint, 
 where it does not run), and "pallas" (the plant and the model term as Pallas kernels, their reverse
 mode as adjoint kernels: GPU; in Pallas' interpreter elsewhere). ``--integrator``, ``--gl-block``
 and ``--unroll`` change the scenario's plant integrator, GL sums (blocks of b) and loop unrolling;
-``--adjoint`` the Pallas kernels' reverse mode (``pallas_plant.ADJOINT``); ``--compile-only``
+``--adjoint`` the Pallas kernels' reverse mode (``pallas_plant.ADJOINT``); ``--dtype`` the
+rollouts' (``scenario.dtype``: float32 or the default float64); ``--compile-only``
 reports the compile times alone.
 """
 from __future__ import annotations
@@ -65,6 +66,7 @@ def main(argv=None):
     ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--adjoint", choices=["kernel", "xla"], help="pallas_plant.ADJOINT: the Pallas kernels' reverse mode")
     ap.add_argument("--substeps", type=int, help="plant steps per control period (default: the scenario's 2)")
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"], help="the scenario's dtype (rollouts, gains, theta)")
     ap.add_argument("--compile-only", action="store_true", help="compile times only (no runs)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -86,19 +88,20 @@ def main(argv=None):
     dev = jax.devices()[0]
     backends = [b for b in args.backends if b != "ffi" or available()[0]]
     _, table = C.load_gain_file(os.path.join(os.path.dirname(__file__), "..", "configs", "tune_init.toml"))
-    base = mj.make_gains(**table)
+    base = mj.make_gains(dtype=jnp.dtype(args.dtype), **table)
     rows = []
-    print(f"device {dev.device_kind} ({dev.platform}), {args.seeds} rollouts per batch, float64")
+    print(f"device {dev.device_kind} ({dev.platform}), {args.seeds} rollouts per batch, {args.dtype}")
     print(f"{'backend':>7} {'T [s]':>6} {'remat':>6} {'fwd comp':>9} {'vg comp':>8} {'fwd [s]':>8} {'vg [s]':>8} {'ratio':>6} {'fwd MB':>8} {'vg MB':>8} {'peak MB':>8}")
     for be, T, B in ((be, T, B) for be in backends for T in args.horizons for B in args.checkpoint):
-        scen = {"duration": T, "backend": be, "integrator": args.integrator, "gl_block": args.gl_block, "unroll": args.unroll}
+        scen = {"duration": T, "backend": be, "integrator": args.integrator, "gl_block": args.gl_block, "unroll": args.unroll,
+                "dtype": args.dtype}
         if args.substeps:
             scen["substeps"] = args.substeps
         cfg = C.validate_tuning({"scenario": scen, "train": {"seeds": args.seeds, "checkpoint_every": B}})
         sc = L.make_scenario(cfg)
         theta = L.to_theta(base, cfg["train"]["tune"], True)
         plants, keys, _ = L.draw(jax.random.PRNGKey(0), args.seeds, sc)
-        phi = jnp.asarray(0.1)
+        phi = jnp.asarray(0.1, args.dtype)
         fwd = lambda th, p, k: L.batch_loss(th, base, p, k, phi, sc)[0]
         vg = jax.value_and_grad(fwd)
         t = time.perf_counter()
@@ -108,7 +111,7 @@ def main(argv=None):
         cg = jax.jit(vg).lower(theta, plants, keys).compile()
         t_cg = time.perf_counter() - t
         row = {"backend": be, "adjoint": pallas_plant.ADJOINT, "integrator": args.integrator, "substeps": sc.loop.substeps,
-               "gl_block": args.gl_block, "unroll": args.unroll, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds,
+               "gl_block": args.gl_block, "unroll": args.unroll, "dtype": args.dtype, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds,
                "compile_forward_s": t_cf, "compile_value_and_grad_s": t_cg}
         if args.compile_only:
             print(f"{be:>7} {T:6.1f} {B:6d} {t_cf:9.1f} {t_cg:8.1f}  (compile only, adjoint {pallas_plant.ADJOINT})", flush=True)

@@ -44,11 +44,12 @@ def main(argv=None):
     cfg.setdefault("scenario", {}).update(duration=args.duration, backend="pallas")
     cfg = C.validate_tuning(cfg)
     _, table = C.load_gain_file(os.path.join(root, "configs", "tune_init.toml"))
-    base = mj.make_gains(**table)
+    dt = jnp.dtype(cfg["scenario"]["dtype"])
+    base = mj.make_gains(dtype=dt, **table)
     sc = L.make_scenario(cfg)
     theta = L.to_theta(base, cfg["train"]["tune"], cfg["train"]["per_joint"])
     plants, keys, _ = L.draw(jax.random.PRNGKey(0), 8, sc)
-    f = lambda th: L.batch_loss(th, base, plants, keys, jnp.asarray(0.1), sc)[0]
+    f = lambda th: L.batch_loss(th, base, plants, keys, jnp.asarray(0.1, dt), sc)[0]
     t = time.perf_counter()
     text = jax.jit(jax.value_and_grad(f)).trace(theta).lower(lowering_platforms=("cuda",)).as_text()
     calls = [line for line in text.splitlines() if "xla.gpu.triton" in line]

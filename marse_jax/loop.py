@@ -98,11 +98,14 @@ def _check_continuous_plant(plant_params: ArmParams):
 def _noise_table(key, n: int, cfg: LoopConfig, dtype):
     """The unit normal draws of E(t) for steps 0..n-1, drawn at once (one vectorised draw instead
     of one per step inside the scan: 1 us of a 12 us control step on one CPU core); step k's draw
-    is that of ``fold_in(key, k)``, as a per-step draw would be. None without a disturbance."""
+    is that of ``fold_in(key, k)``, as a per-step draw would be. None without a disturbance.
+    Drawn in the widest float enabled and rounded to the rollout's dtype: a float32 rollout sees
+    the float64 one's disturbance (a float32 draw is another sample, not a rounding of it)."""
     if cfg.disturbance_sigma == 0 or key is None:
         return None
     shape = () if cfg.disturbance_shared else (N_JOINTS,)
-    return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(key, k), shape, dtype))(jnp.arange(n))
+    wide = jax.dtypes.canonicalize_dtype(jnp.float64)
+    return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(key, k), shape, wide))(jnp.arange(n)).astype(dtype)
 
 
 def _disturbance(noise, k, cfg: LoopConfig, dtype, scale=1.0):

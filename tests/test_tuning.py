@@ -1,6 +1,7 @@
 """The tuner: its gradient against finite differences, recovery of known-optimal gains on a toy
 plant (closed-form LQR), step rejection, and resumption giving the uninterrupted result."""
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -267,3 +268,36 @@ def test_loss_gradient_on_the_pallas_kernels_equals_native():
     for k in theta:
         np.testing.assert_allclose(gb[k], ga[k], rtol=1e-9, atol=1e-12 * float(jnp.abs(ga[k]).max()), err_msg=k)
         assert float(jnp.abs(ga[k]).max()) > 0, k
+
+
+
+def test_float32_costs_equal_float64_to_rounding():
+    """scenario.dtype = "float32" (the GPU config's speed option) against the float64 reference on
+    the same plant draws and disturbance: each rollout's cost over 0.3 s, exact sign, started on
+    the reference's first pose."""
+    cfgs = [C.validate_tuning({"scenario": {"duration": 0.3, "integrator": "euler", "substeps": 1, "gl_block": 64,
+                                            "backend": "native", "dtype": dt}}) for dt in ("float64", "float32")]
+    _, table = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))
+    costs = []
+    for cfg in cfgs:
+        sc = L.make_scenario(cfg)
+        g = mj.make_gains(dtype=sc.robot.mass.dtype, **table)
+        plants, keys, _ = L.draw(jax.random.PRNGKey(5), 4, sc)
+        c, div, tr = jax.jit(jax.vmap(lambda p, k: L.rollout_cost(g, p, k, sc, exact_sign=True)))(plants, keys)
+        assert not bool(div.any()) and tr.q.dtype == sc.robot.mass.dtype
+        costs.append(np.asarray(c, np.float64))
+    np.testing.assert_allclose(costs[1], costs[0], rtol=3e-3)
+    assert np.ptp(costs[0]) > 1e-2 * costs[0].mean()  # the draws differ: a float32 run of other draws would fail
+
+
+@pytest.mark.slow  # ~2 min: two value_and_grad compiles
+def test_float32_loss_and_gradient_equal_float64_to_rounding():
+    """The same comparison for the tuning loss's value_and_grad (tanh sign, two draws): the float32
+    gradient must point where the float64 one does; benchmarks/precision.py gives it at 3 and 10 s."""
+    sys.path.insert(0, ROOT)  # benchmarks/ beside tests/
+    from benchmarks.precision import compare
+
+    r = compare(0.3, 2, {"integrator": "euler", "substeps": 1, "gl_block": 64, "backend": "native"})
+    assert r["loss_rel"] < 1e-3 and r["cost_rel_max"] < 3e-3, r
+    assert r["grad_rel"] < 1e-2 and r["grad_cos"] > 0.9999, r
+    assert all(v < 3e-2 for v in r["block_rel"].values()), r["block_rel"]

@@ -1,6 +1,7 @@
 """marse-tune's config checks: bad input is refused with the key named, and nothing is written."""
 import os
 
+import jax
 import pytest
 
 from tuning import config as C
@@ -58,6 +59,7 @@ def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_te
         ("[scenario]\ngl_block = -1\n", "scenario.gl_block"),
         ("[scenario]\ngl_block = 2.5\n", "scenario.gl_block"),
         ("[scenario]\nunroll = 0\n", "scenario.unroll"),
+        ("[scenario]\ndtype = \"float16\"\n", "scenario.dtype"),
     ],
 )
 def test_bad_tuning_config_names_the_key(cfg_text, key):
@@ -95,3 +97,9 @@ def test_scenario_keys_reach_the_rollout():
     assert (sc.loop.mode, sc.loop.integrator, sc.options.gl_block) == ("continuous", "rk4", 64)
     sc = L.make_scenario(C.validate_tuning({}))
     assert (sc.loop.integrator, sc.loop.unroll, sc.options.gl_block) == ("rk4", 1, 0)
+    assert sc.robot.mass.dtype == sc.nominal.mass.dtype == "float64"
+    cfg = C.validate_tuning({"scenario": {"dtype": "float32"}})
+    sc = L.make_scenario(cfg)
+    assert sc.robot.mass.dtype == sc.nominal.mass.dtype == "float32"
+    assert L.draw(jax.random.PRNGKey(0), 2, sc)[0].mass.dtype == "float32"
+    assert L.make_scenario(cfg, mode="continuous", dtype="float64").robot.mass.dtype == "float64"  # the held-out evaluation

@@ -29,7 +29,7 @@ DEFAULTS = {
         "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 1.0, "mode": "sampled",
         "control_rate": 1000.0, "substeps": 2, "disturbance_sigma": 0.5, "memory_s": 0.25,
         "nominal_body_mass": 75.0, "body_mass": [50.0, 110.0], "friction_scale": [0.5, 1.5],
-        "backend": "auto", "integrator": "rk4", "gl_block": 0, "unroll": 1,
+        "backend": "auto", "integrator": "rk4", "gl_block": 0, "unroll": 1, "dtype": "float64",
     },
     "loss": {
         "ise_weight": 1.0, "effort_weight": 1e-4, "chattering_weight": 1e-4, "workspace_weight": 100.0,
@@ -102,6 +102,9 @@ def validate_tuning(cfg: dict) -> dict:
               "use mode = 'sampled', or integrator = 'rk4'")
     s["gl_block"] = _number("scenario.gl_block", s["gl_block"], lo=0, hi=4096, integer=True)
     s["unroll"] = _number("scenario.unroll", s["unroll"], lo=1, hi=64, integer=True)
+    if s["dtype"] not in ("float64", "float32"):
+        _fail("scenario.dtype", f"unknown dtype {s['dtype']!r}",
+              "use 'float64' or 'float32' (training rollouts only; the held-out evaluation is always float64)")
     s["duration"] = _number("scenario.duration", s["duration"], lo=0.0, hi=60.0, lo_open=True)
     s["control_rate"] = _number("scenario.control_rate", s["control_rate"], lo=10.0, hi=1e5)
     s["substeps"] = _number("scenario.substeps", s["substeps"], lo=1, hi=100, integer=True)

@@ -45,12 +45,15 @@ class Scenario(NamedTuple):
     backend: str = "native"  # rollout backend: "native" (XLA), "ffi" (the model compiled from C++, CPU) or "pallas" (GPU kernels)
 
 
-def make_scenario(cfg: dict, mode: str | None = None) -> Scenario:
+def make_scenario(cfg: dict, mode: str | None = None, dtype: str | None = None) -> Scenario:
+    """The scenario of a validated config; ``mode`` and ``dtype`` override the config's (the
+    held-out evaluation runs both modes, in float64)."""
     s, l, t = cfg["scenario"], cfg["loss"], cfg["train"]
     mode = mode or s["mode"]
-    robot = mj.etsmarse_params()
+    dt = jnp.dtype(dtype or s["dtype"])  # the rollouts follow the parameters' dtype (loop.rollout)
+    robot = mj.etsmarse_params(dtype=dt)
     if mode == "continuous":  # the implicit mode has no saturation or backlash
-        robot = robot._replace(torque_limit=jnp.full(7, jnp.inf), backlash=jnp.zeros(7))
+        robot = robot._replace(torque_limit=jnp.full(7, jnp.inf, dt), backlash=jnp.zeros(7, dt))
     h = 1.0 / s["control_rate"]
     loop = mj.LoopConfig(mode=mode, h=h, substeps=s["substeps"], disturbance_sigma=s["disturbance_sigma"],
                          checkpoint_every=t["checkpoint_every"], integrator=s["integrator"] if mode == "sampled" else "rk4",
@@ -97,11 +100,12 @@ def to_theta(gains: Gains, tune, per_joint: bool):
 
 
 def from_theta(theta, base: Gains) -> Gains:
-    """Gains with the tuned fields replaced by the map of ``theta``; the rest from ``base``."""
+    """Gains with the tuned fields replaced by the map of ``theta``; the rest from ``base``, all in
+    ``base``'s dtype."""
     vals = base._asdict()
     for k, z in theta.items():
         v = MU_LO + (MU_HI - MU_LO) * jax.nn.sigmoid(z) if k in ("mu", "mu_s") else jnp.exp(z)
-        vals[k] = jnp.broadcast_to(v, (7,))
+        vals[k] = jnp.broadcast_to(v, (7,)).astype(vals[k].dtype)
     if "mu" in theta and "mu_s" not in theta:
         vals["mu_s"] = vals["mu"]
     return Gains(**vals)
@@ -111,10 +115,13 @@ def from_theta(theta, base: Gains) -> Gains:
 
 
 def draw(key, n: int, sc: Scenario):
-    """n plant draws (body mass and friction scale, uniform) and n noise keys, stacked."""
+    """n plant draws (body mass and friction scale, uniform) and n noise keys, stacked. Drawn in
+    the widest float enabled, rounded to the scenario's dtype: float32 and float64 scenarios get
+    the same draws (to rounding)."""
     kb, kf, kn = jax.random.split(key, 3)
-    bm = jax.random.uniform(kb, (n,), minval=sc.body_mass[0], maxval=sc.body_mass[1], dtype=sc.robot.mass.dtype)
-    fs = jax.random.uniform(kf, (n,), minval=sc.friction_scale[0], maxval=sc.friction_scale[1], dtype=sc.robot.mass.dtype)
+    wide, dt = jax.dtypes.canonicalize_dtype(jnp.float64), sc.robot.mass.dtype
+    bm = jax.random.uniform(kb, (n,), minval=sc.body_mass[0], maxval=sc.body_mass[1], dtype=wide).astype(dt)
+    fs = jax.random.uniform(kf, (n,), minval=sc.friction_scale[0], maxval=sc.friction_scale[1], dtype=wide).astype(dt)
     plants = jax.vmap(lambda b, f: mj.scale_params(mj.add_human_arm(sc.robot, b), 1.0, f))(bm, fs)
     return plants, jax.random.split(kn, n), {"body_mass": bm, "friction_scale": fs}
 

@@ -75,7 +75,7 @@ class Tuner:
 
         self.cfg, self.jax, self.jnp, self.L = cfg, jax, jnp, L
         t = cfg["train"]
-        self.base = mj.make_gains(**init_table)
+        self.base = mj.make_gains(dtype=jnp.dtype(cfg["scenario"]["dtype"]), **init_table)  # theta, Adam in the rollouts' dtype
         mj.validate_gains(self.base)
         self.theta0 = L.to_theta(self.base, t["tune"], t["per_joint"])
         self.steps = t["steps"]
@@ -186,7 +186,7 @@ def make_evaluator(cfg, n_seeds, mode):
     from marse_jax.sharding import vmap_sharded
     from tuning import loss as L
 
-    sc = L.make_scenario(cfg, mode=mode)
+    sc = L.make_scenario(cfg, mode=mode, dtype="float64")  # float64 whatever the training dtype
     sc = sc._replace(loop=sc.loop._replace(checkpoint_every=0))
     key = jax.random.fold_in(jax.random.PRNGKey(cfg["train"]["seed"]), 10**6)  # training uses folds 0..steps-1
     plants, keys, _ = L.draw(key, n_seeds, sc)
@@ -202,7 +202,7 @@ def make_evaluator(cfg, n_seeds, mode):
     run = jax.jit(batch)
 
     def evaluate(gains):
-        costs, div, m, t_div, j_div = run(gains)
+        costs, div, m, t_div, j_div = run(jax.tree.map(lambda x: jax.numpy.asarray(x, jax.numpy.float64), gains))
         div = np.asarray(div)
         ok = ~div
         res = {"mode": mode, "n": int(n_seeds), "diverged": int(div.sum())}

@@ -1,0 +1,85 @@
+"""The tuning loss and its gradient in float32 against float64 on the same draws (issue 5).
+
+    python benchmarks/precision.py [--horizons 0.3 3] [--seeds 8] [--backend native] [--integrator euler]
+                                   [--substeps 1] [--gl-block 64] [--json FILE]
+
+For each horizon: the batch loss and value_and_grad of the default scenario (with the given
+backend, integrator, plant steps per period and GL blocks) with the scenario's ``dtype`` float64
+and float32: the relative difference of the loss and of each rollout's cost, and of the gradient
+(relative norm of the difference, cosine, worst parameter block). Plant draws and disturbance are
+the same in both (drawn in float64, rounded). A float32 tuning run (``scenario.dtype``) is worth
+its speed only where these are small next to the gradient's own noise over seeds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from tuning.config import atomic_write  # noqa: E402
+
+
+def compare(horizon, seeds, scen, key=0, phi=0.1):
+    """{'loss_rel', 'cost_rel_max', 'grad_rel', 'grad_cos', 'block_rel'} of float32 against float64."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import marse_jax as mj
+    from tuning import config as C
+    from tuning import loss as L
+
+    _, table = C.load_gain_file(os.path.join(os.path.dirname(__file__), "..", "configs", "tune_init.toml"))
+    res = {}
+    for dt in ("float64", "float32"):
+        cfg = C.validate_tuning({"scenario": {**scen, "duration": horizon, "dtype": dt}, "train": {"seeds": seeds}})
+        sc = L.make_scenario(cfg)
+        base = mj.make_gains(dtype=jnp.dtype(dt), **table)
+        theta = L.to_theta(base, cfg["train"]["tune"], cfg["train"]["per_joint"])
+        plants, keys, _ = L.draw(jax.random.PRNGKey(key), seeds, sc)
+        vg = jax.jit(lambda th, p, k: jax.value_and_grad(L.batch_loss, has_aux=True)(th, base, p, k, jnp.asarray(phi, dt), sc))
+        (loss, (costs, _)), grad = vg(theta, plants, keys)
+        res[dt] = (float(loss), np.asarray(costs, np.float64), {k: np.asarray(v, np.float64) for k, v in grad.items()})
+    (l64, c64, g64), (l32, c32, g32) = res["float64"], res["float32"]
+    a = np.concatenate([g64[k].ravel() for k in sorted(g64)])
+    b = np.concatenate([g32[k].ravel() for k in sorted(g64)])
+    return {"loss_64": l64, "loss_32": l32, "loss_rel": abs(l32 - l64) / abs(l64),
+            "cost_rel_max": float(np.max(np.abs(c32 - c64) / np.abs(c64))),
+            "grad_rel": float(np.linalg.norm(a - b) / np.linalg.norm(a)),
+            "grad_cos": float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b))),
+            "block_rel": {k: float(np.linalg.norm(g32[k] - g64[k]) / np.linalg.norm(g64[k])) for k in sorted(g64)}}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--horizons", type=float, nargs="+", default=[0.3, 3.0])
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--backend", default="native", choices=["native", "pallas"])
+    ap.add_argument("--integrator", default="euler", choices=["rk4", "euler"])
+    ap.add_argument("--substeps", type=int, default=1)
+    ap.add_argument("--gl-block", type=int, default=64)
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    dev = jax.devices()[0]
+    scen = {"backend": args.backend, "integrator": args.integrator, "substeps": args.substeps, "gl_block": args.gl_block}
+    print(f"device {dev.device_kind} ({dev.platform}), {args.seeds} rollouts, {scen}")
+    print(f"{'T [s]':>6} {'loss f64':>10} {'loss rel':>9} {'cost max':>9} {'grad rel':>9} {'cos':>10}  worst block")
+    rows = []
+    for T in args.horizons:
+        r = compare(T, args.seeds, scen)
+        worst = max(r["block_rel"], key=r["block_rel"].get)
+        print(f"{T:6.2f} {r['loss_64']:10.5g} {r['loss_rel']:9.2e} {r['cost_rel_max']:9.2e} {r['grad_rel']:9.2e} {r['grad_cos']:10.7f}  "
+              f"{worst} {r['block_rel'][worst]:.2e}", flush=True)
+        rows.append({"horizon_s": T, "seeds": args.seeds, **scen, **r})
+    if args.json:
+        atomic_write(args.json, json.dumps({"device": f"{dev.device_kind} ({dev.platform})", "jax": jax.__version__, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
