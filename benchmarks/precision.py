@@ -7,7 +7,9 @@ For each horizon: the batch loss and value_and_grad of the default scenario (wit
 backend, integrator, plant steps per period and GL blocks) with the scenario's ``dtype`` float64
 and float32: the relative difference of the loss and of each rollout's cost, and of the gradient
 (relative norm of the difference, cosine, worst parameter block). Plant draws and disturbance are
-the same in both (drawn in float64, rounded). A float32 tuning run (``scenario.dtype``) is worth
+the same in both (drawn in float64, rounded). "f64 pert": the float64 gradient against itself with
+the plant masses scaled by 1 + ``--perturb`` (default 1e-7, float32's rounding): how far the
+gradient moves under a change of that size -- float32 cannot be held to less. A float32 tuning run (``scenario.dtype``) is worth
 its speed only where these are small next to the gradient's own noise over seeds.
 """
 from __future__ import annotations
@@ -22,8 +24,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from tuning.config import atomic_write  # noqa: E402
 
 
-def compare(horizon, seeds, scen, key=0, phi=0.1):
-    """{'loss_rel', 'cost_rel_max', 'grad_rel', 'grad_cos', 'block_rel'} of float32 against float64."""
+def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0):
+    """{'loss_rel', 'cost_rel_max', 'grad_rel', 'grad_cos', 'block_rel'} of float32 against float64;
+    with ``perturb`` > 0 also 'grad_rel_perturbed': float64 against float64 with every plant mass
+    scaled by 1 + perturb (how far the gradient moves under a change of rounding size)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -41,16 +45,25 @@ def compare(horizon, seeds, scen, key=0, phi=0.1):
         theta = L.to_theta(base, cfg["train"]["tune"], cfg["train"]["per_joint"])
         plants, keys, _ = L.draw(jax.random.PRNGKey(key), seeds, sc)
         vg = jax.jit(lambda th, p, k: jax.value_and_grad(L.batch_loss, has_aux=True)(th, base, p, k, jnp.asarray(phi, dt), sc))
-        (loss, (costs, _)), grad = vg(theta, plants, keys)
-        res[dt] = (float(loss), np.asarray(costs, np.float64), {k: np.asarray(v, np.float64) for k, v in grad.items()})
+        runs = [(dt, plants)]
+        if dt == "float64" and perturb:  # the float64 gradient's own sensitivity: masses scaled by 1 + perturb
+            runs.append(("perturbed", plants._replace(mass=plants.mass * (1 + perturb))))
+        for name, p in runs:
+            (loss, (costs, _)), grad = vg(theta, p, keys)
+            res[name] = (float(loss), np.asarray(costs, np.float64), {k: np.asarray(v, np.float64) for k, v in grad.items()})
     (l64, c64, g64), (l32, c32, g32) = res["float64"], res["float32"]
-    a = np.concatenate([g64[k].ravel() for k in sorted(g64)])
-    b = np.concatenate([g32[k].ravel() for k in sorted(g64)])
-    return {"loss_64": l64, "loss_32": l32, "loss_rel": abs(l32 - l64) / abs(l64),
-            "cost_rel_max": float(np.max(np.abs(c32 - c64) / np.abs(c64))),
-            "grad_rel": float(np.linalg.norm(a - b) / np.linalg.norm(a)),
-            "grad_cos": float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b))),
-            "block_rel": {k: float(np.linalg.norm(g32[k] - g64[k]) / np.linalg.norm(g64[k])) for k in sorted(g64)}}
+    flat = lambda g: np.concatenate([g[k].ravel() for k in sorted(g64)])
+    a, b = flat(g64), flat(g32)
+    out = {"loss_64": l64, "loss_32": l32, "loss_rel": abs(l32 - l64) / abs(l64),
+           "cost_rel_max": float(np.max(np.abs(c32 - c64) / np.abs(c64))),
+           "grad_rel": float(np.linalg.norm(a - b) / np.linalg.norm(a)),
+           "grad_cos": float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b))),
+           "block_rel": {k: float(np.linalg.norm(g32[k] - g64[k]) / np.linalg.norm(g64[k])) for k in sorted(g64)}}
+    if perturb:
+        c = flat(res["perturbed"][2])
+        out.update(perturb=perturb, grad_rel_perturbed=float(np.linalg.norm(a - c) / np.linalg.norm(a)),
+                   loss_rel_perturbed=abs(res["perturbed"][0] - l64) / abs(l64))
+    return out
 
 
 def main(argv=None):
@@ -61,6 +74,7 @@ def main(argv=None):
     ap.add_argument("--integrator", default="euler", choices=["rk4", "euler"])
     ap.add_argument("--substeps", type=int, default=1)
     ap.add_argument("--gl-block", type=int, default=64)
+    ap.add_argument("--perturb", type=float, default=1e-7, help="relative mass perturbation of the float64 sensitivity run (0: none)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     import jax
@@ -69,12 +83,13 @@ def main(argv=None):
     dev = jax.devices()[0]
     scen = {"backend": args.backend, "integrator": args.integrator, "substeps": args.substeps, "gl_block": args.gl_block}
     print(f"device {dev.device_kind} ({dev.platform}), {args.seeds} rollouts, {scen}")
-    print(f"{'T [s]':>6} {'loss f64':>10} {'loss rel':>9} {'cost max':>9} {'grad rel':>9} {'cos':>10}  worst block")
+    print(f"{'T [s]':>6} {'loss f64':>10} {'loss rel':>9} {'cost max':>9} {'grad rel':>9} {'cos':>10} {'f64 pert':>9}  worst block")
     rows = []
     for T in args.horizons:
-        r = compare(T, args.seeds, scen)
+        r = compare(T, args.seeds, scen, perturb=args.perturb)
         worst = max(r["block_rel"], key=r["block_rel"].get)
-        print(f"{T:6.2f} {r['loss_64']:10.5g} {r['loss_rel']:9.2e} {r['cost_rel_max']:9.2e} {r['grad_rel']:9.2e} {r['grad_cos']:10.7f}  "
+        print(f"{T:6.2f} {r['loss_64']:10.5g} {r['loss_rel']:9.2e} {r['cost_rel_max']:9.2e} {r['grad_rel']:9.2e} {r['grad_cos']:10.7f} "
+              f"{r.get('grad_rel_perturbed', float('nan')):9.2e}  "
               f"{worst} {r['block_rel'][worst]:.2e}", flush=True)
         rows.append({"horizon_s": T, "seeds": args.seeds, **scen, **r})
     if args.json:

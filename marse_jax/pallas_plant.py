@@ -72,17 +72,20 @@ def _unkey(key) -> dict:
 
 N_OPERANDS = 22  # traced parameters as kernel operands: 4 kinematic, 3 gravity, mass, 3 COM, 9 inertia, 2 friction
 N_OPERANDS_ID = 20  # without friction
+N_KINEMATIC = 7  # the first 7 of them; with the kinematics compiled in, the other 15 (13) are operands
 
 
-def _operands(params: ArmParams, dtype, friction=True):
+def _operands(params: ArmParams, dtype, friction=True, kinematic=True):
     """The parameters as kernel operands, each (..., 7): alpha, a, d, theta_offset, the gravity's
-    x, y, z (each repeated over the joints), mass, the COM's x, y, z, the 9 inertia entries
-    (row-major), and (``friction``) the viscous and Coulomb coefficients."""
+    x, y, z (each repeated over the joints) -- unless ``kinematic`` is False --, mass, the COM's x,
+    y, z, the 9 inertia entries (row-major), and (``friction``) the viscous and Coulomb coefficients."""
     f = lambda x: jnp.asarray(x, dtype)
-    g = f(params.gravity)
     c, I = f(params.com), f(params.inertia)
-    out = [f(params.alpha), f(params.a), f(params.d), f(params.theta_offset)]
-    out += [jnp.broadcast_to(g[..., k, None], g.shape[:-1] + (N_JOINTS,)) for k in range(3)]
+    out = []
+    if kinematic:
+        g = f(params.gravity)
+        out += [f(params.alpha), f(params.a), f(params.d), f(params.theta_offset)]
+        out += [jnp.broadcast_to(g[..., k, None], g.shape[:-1] + (N_JOINTS,)) for k in range(3)]
     out += [f(params.mass)] + [c[..., k] for k in range(3)] + [I[..., r, k] for r in range(3) for k in range(3)]
     if friction:
         out += [f(params.friction_viscous), f(params.friction_coulomb)]
@@ -111,9 +114,21 @@ class _Arm:
     @classmethod
     def from_operands(cls, rows):
         """From the kernel's operand rows (lists of 7 vectors each), in the order of :func:`_operands`."""
-        links = [(rows[7][i], tuple(rows[8 + k][i] for k in range(3)), tuple(rows[11 + k][i] for k in range(9))) for i in range(N_JOINTS)]
-        fv, fc = (rows[20], rows[21]) if len(rows) > 20 else (None, None)
+        links, fv, fc = cls._dynamic(rows[N_KINEMATIC:])
         return cls(rows[0], rows[1], rows[2], rows[3], tuple(rows[4 + k][0] for k in range(3)), links, fv, fc)
+
+    @classmethod
+    def from_kinematics(cls, K, rows):
+        """The kinematic parameters compiled in (``K``: NumPy arrays), the others operand rows in the
+        order of ``_operands(..., kinematic=False)``."""
+        fl = lambda x: [float(v) for v in x]
+        links, fv, fc = cls._dynamic(rows)
+        return cls(fl(K["alpha"]), fl(K["a"]), fl(K["d"]), fl(K["theta_offset"]), tuple(fl(K["gravity"])), links, fv, fc, constant=True)
+
+    @staticmethod
+    def _dynamic(rows):
+        links = [(rows[0][i], tuple(rows[1 + k][i] for k in range(3)), tuple(rows[4 + k][i] for k in range(9))) for i in range(N_JOINTS)]
+        return (links,) + ((rows[13], rows[14]) if len(rows) > 13 else (None, None))
 
 
 def _links(arm: _Arm, q):
@@ -123,8 +138,8 @@ def _links(arm: _Arm, q):
         th = q[i] + arm.offset[i]
         ct, st = jnp.cos(th), jnp.sin(th)
         ca, sa = arm.ca[i], arm.sa[i]
-        R = (ct, -st, 0.0, ca * st, ca * ct, -sa, sa * st, sa * ct, ca)
-        p = (arm.a[i], -sa * arm.d[i], ca * arm.d[i])
+        R = (ct, -st, 0.0, D._mul(ca, st), D._mul(ca, ct), D._neg(sa), D._mul(sa, st), D._mul(sa, ct), ca)
+        p = (arm.a[i], D._neg(D._mul(sa, arm.d[i])), D._mul(ca, arm.d[i]))
         m, c, I = arm.links[i]
         out.append((R, p, c, I, m))
     return out
@@ -295,6 +310,26 @@ def _params_from(rows, dtype, friction=True):
                      backlash=z, torque_limit=z, q_min=z, q_max=z)
 
 
+def _kinematic_rows(K, like):
+    """The compiled-in kinematic parameters as the first N_KINEMATIC operand rows, shaped ``like``."""
+    g = np.asarray(K["gravity"])
+    rows = [K["alpha"], K["a"], K["d"], K["theta_offset"]] + [np.full(N_JOINTS, g[k]) for k in range(3)]
+    return [jnp.broadcast_to(jnp.asarray(r, like.dtype), like.shape) for r in rows]
+
+
+def _parameter_source(P, K, friction):
+    """(arm, params, n): the kernel code's parameters from its operand rows (an _Arm), the XLA
+    form's (an ArmParams) and the number of operand rows, for parameters all compiled in (``P``),
+    the kinematic ones compiled in (``K``) or none."""
+    if P is not None:
+        return (lambda rows: _Arm.from_constants(P)), (lambda rows, dt: _constant_params(P, dt)), 0
+    n = N_OPERANDS if friction else N_OPERANDS_ID
+    if K is not None:
+        return ((lambda rows: _Arm.from_kinematics(K, rows)),
+                (lambda rows, dt: _params_from(_kinematic_rows(K, rows[0]) + list(rows), dt, friction)), n - N_KINEMATIC)
+    return (lambda rows: _Arm.from_operands(rows)), (lambda rows, dt: _params_from(rows, dt, friction)), n
+
+
 def _constant_params(P, dtype):
     z = np.zeros(N_JOINTS)
     return ArmParams(**{k: np.asarray(P.get(k, z)).astype(dtype) for k in ArmParams._fields})
@@ -366,11 +401,12 @@ def _kernel_op(fn, back, xla, n_in: int, n_out: int, block: int, interpret: bool
 
 
 @functools.lru_cache(maxsize=64)
-def _step_op(key, h: float, method: str, smooth: float, block: int, interpret: bool, adjoint: str):
-    """The step as a custom_vjp op of (q, v, f[, the N_OPERANDS parameter operands]); ``key``: the
-    compiled-in parameters, or None when they come as operands."""
-    P = _unkey(key) if key is not None else None  # NumPy arrays: a jnp array made here would be a tracer of the first caller's trace
-    arm = (lambda rows: _Arm.from_operands(rows)) if P is None else (lambda rows: _Arm.from_constants(P))
+def _step_op(key, kin, h: float, method: str, smooth: float, block: int, interpret: bool, adjoint: str):
+    """The step as a custom_vjp op of (q, v, f[, the parameter operands]); ``key``: the compiled-in
+    parameters, or None when they come as operands -- all N_OPERANDS, or with ``kin`` (the
+    compiled-in kinematic parameters) the N_OPERANDS - N_KINEMATIC others."""
+    unkey = lambda k: _unkey(k) if k is not None else None  # NumPy arrays: a jnp array made here would be a tracer of the first caller's trace
+    arm, params, n = _parameter_source(unkey(key), unkey(kin), friction=True)
     fn = lambda q, v, f, *rows: _integrate(arm(rows), q, v, f, h, method, smooth)
     # the adjoint runs RK4's stages written out (a loop's VJP inside a kernel would stack its
     # residuals) and the accelerations' implicit-function adjoint
@@ -380,23 +416,21 @@ def _step_op(key, h: float, method: str, smooth: float, block: int, interpret: b
         return _integrate(arm(rows), q, v, f, h, method, smooth, unrolled=True, accel=lambda q, v: acc(list(rows), q, v, f))
 
     def xla(q, v, f, *rows):
-        p = _params_from(rows, q.dtype) if P is None else _constant_params(P, q.dtype)
-        return plant.step(p, q, v, f, h, method, 0.0, smooth)
+        return plant.step(params(rows, q.dtype), q, v, f, h, method, 0.0, smooth)
 
-    return _kernel_op(fn, back, xla, 3 + (N_OPERANDS if P is None else 0), 2, block, interpret, adjoint)
+    return _kernel_op(fn, back, xla, 3 + n, 2, block, interpret, adjoint)
 
 
 @functools.lru_cache(maxsize=64)
-def _id_op(key, block: int, interpret: bool, adjoint: str):
-    P = _unkey(key) if key is not None else None
-    arm = (lambda rows: _Arm.from_operands(rows)) if P is None else (lambda rows: _Arm.from_constants(P))
+def _id_op(key, kin, block: int, interpret: bool, adjoint: str):
+    unkey = lambda k: _unkey(k) if k is not None else None
+    arm, params, n = _parameter_source(unkey(key), unkey(kin), friction=False)
     fn = lambda q, v, a, *rows: (_id(arm(rows), q, v, a),)
 
     def xla(q, v, a, *rows):
-        p = _params_from(rows, q.dtype, friction=False) if P is None else _constant_params(P, q.dtype)
-        return (D.inverse_dynamics(p, q, v, a),)
+        return (D.inverse_dynamics(params(rows, q.dtype), q, v, a),)
 
-    op = _kernel_op(fn, fn, xla, 3 + (N_OPERANDS_ID if P is None else 0), 1, block, interpret, adjoint)
+    op = _kernel_op(fn, fn, xla, 3 + n, 1, block, interpret, adjoint)
     return lambda *xs: op(*xs)[0]
 
 
@@ -421,16 +455,23 @@ def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_
     ``adjoint``: how reverse mode runs (default ADJOINT: "kernel" or "xla")."""
     if method not in plant.METHODS:
         raise ValueError(f"step: method={method!r} is not one of {plant.METHODS}")
-    key = _compiled_in(params, KINEMATIC + DYNAMIC)
+    key, kin = _keys(params, DYNAMIC)
     dt = jnp.result_type(q, qd, tau)
-    q, qd, tau, external, *rows = _prepare(q, qd, tau, external, *(_operands(params, dt) if key is None else []))
-    op = _step_op(key, float(h), method, float(friction_smooth), int(block), _interpret(interpret), adjoint or ADJOINT)
+    q, qd, tau, external, *rows = _prepare(q, qd, tau, external, *(_operands(params, dt, kinematic=kin is None) if key is None else []))
+    op = _step_op(key, kin, float(h), method, float(friction_smooth), int(block), _interpret(interpret), adjoint or ADJOINT)
     return op(q, qd, tau - external, *rows)
 
 
 def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=None, adjoint=None):
     """:func:`marse_jax.dynamics.inverse_dynamics` (tau = M qdd + C qd + G, eq 2) as one Pallas kernel."""
-    key = _compiled_in(params, KINEMATIC + ("mass", "com", "inertia"))
+    key, kin = _keys(params, ("mass", "com", "inertia"))
     dt = jnp.result_type(q, qd, qdd)
-    q, qd, qdd, *rows = _prepare(q, qd, qdd, *(_operands(params, dt, friction=False) if key is None else []))
-    return _id_op(key, int(block), _interpret(interpret), adjoint or ADJOINT)(q, qd, qdd, *rows)
+    q, qd, qdd, *rows = _prepare(q, qd, qdd, *(_operands(params, dt, friction=False, kinematic=kin is None) if key is None else []))
+    return _id_op(key, kin, int(block), _interpret(interpret), adjoint or ADJOINT)(q, qd, qdd, *rows)
+
+
+def _keys(params: ArmParams, dynamic):
+    """(key of all the parameters read, None) when all are concrete; (None, key of the kinematic
+    ones) when only those are (parameter draws in tuning vary masses and friction); (None, None)."""
+    key = _compiled_in(params, KINEMATIC + tuple(dynamic))
+    return (key, None) if key is not None else (None, _compiled_in(params, KINEMATIC))

@@ -50,7 +50,7 @@ def test_equation_of_motion_and_inverse_dynamics_match_mujoco():
 
 
 @pytest.mark.parametrize("method,smooth", [("euler", 0.05), ("rk4", 0.0)])
-def test_equals_the_xla_step(method, smooth):
+def test_equals_the_xla_step(method, smooth, monkeypatch):
     """Batches that are no multiple of the kernel's block (70 arms in blocks of 32), nested vmaps
     (one axis each, the torque shared by one of them), one arm unbatched."""
     p = _params()
@@ -77,6 +77,18 @@ def test_equals_the_xla_step(method, smooth):
     drawn = lambda f: jax.jit(jax.vmap(lambda pp, a, b, c, d: f(pp, a, b, c, 1e-3, method, d, smooth)))(ps, q, v, t, e)
     for x, y in zip(drawn(pallas_plant.step), drawn(plant.step)):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
+    # the same draws made inside the vmapped function (as tuning.loss does): the kinematics stay
+    # concrete and are compiled in, masses, inertias and friction are the operands
+    seen = []
+    keys = pallas_plant._keys
+    monkeypatch.setattr(pallas_plant, "_keys", lambda *a: seen.append(keys(*a)) or seen[-1])
+    ms, ss, robot = jnp.linspace(50.0, 110.0, 70), jnp.linspace(0.5, 1.5, 70), mj.etsmarse_params()
+    inner = lambda f: jax.jit(jax.vmap(lambda m, s, a, b, c, d: f(
+        mj.add_human_arm(robot, m)._replace(friction_viscous=0.3 * s * jnp.ones(7), friction_coulomb=0.2 * s * jnp.ones(7)),
+        a, b, c, 1e-3, method, d, smooth)))(ms, ss, q, v, t, e)
+    for x, y in zip(inner(pallas_plant.step), drawn(plant.step)):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
+    assert seen and seen[-1][0] is None and seen[-1][1] is not None, "expected the kinematics compiled in"
 
 
 # RK4 slow: the kernel form's interpreter takes 90 s; the XLA form (35 s) adds little, the forward

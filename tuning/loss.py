@@ -126,14 +126,35 @@ def draw(key, n: int, sc: Scenario):
     return plants, jax.random.split(kn, n), {"body_mass": bm, "friction_scale": fs}
 
 
+FIXED = ("alpha", "a", "d", "theta_offset", "gravity")  # the kinematics: no plant draw changes them
+
+
 def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=False):
-    """(cost, diverged, trajectory) of one rollout. ``phi``: boundary-layer width (tanh sign)."""
+    """(cost, diverged, trajectory) of one rollout. ``phi``: boundary-layer width (tanh sign).
+    ``plant``: one of :func:`draw`'s plants. Draws vary masses, inertias and friction only; the
+    kinematic fields (FIXED) are taken from ``sc.robot``, constants of the compiled program, so
+    that the Pallas kernels compile them in (pallas_plant: kinematics compiled in, the rest
+    operands) where a vmapped draw would hand them over as per-arm operands. A plant with other
+    kinematics is refused where it is concrete; a traced one cannot be checked."""
+    _check_fixed(plant, sc.robot)
+    plant = plant._replace(**{k: getattr(sc.robot, k) for k in FIXED})
     opts = sc.options._replace(sign="exact") if exact_sign else sc.options._replace(sign="tanh", phi=phi)
     q0 = sc.reference(jnp.asarray(0.0, plant.mass.dtype))[0] if sc.q0 is None else sc.q0
     tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts, q0=q0, backend=sc.backend)
     ise, effort, tv, ws = cost_terms(tr, plant, sc)
     cost = jnp.where(tr.diverged, DIVERGED_COST, ise + effort + tv + ws)
     return cost, tr.diverged, tr
+
+
+def _check_fixed(plant, robot):
+    for k in FIXED:
+        try:
+            v = np.asarray(getattr(plant, k))
+        except jax.errors.TracerArrayConversionError:
+            continue
+        if not np.array_equal(np.broadcast_to(v, np.shape(getattr(robot, k))), np.asarray(getattr(robot, k))):
+            raise ValueError(f"rollout_cost: the plant's {k!r} differs from the scenario robot's; plant draws vary masses, "
+                             "inertias and friction only -- build the scenario from that robot (make_scenario, Scenario.robot)")
 
 
 def cost_terms(tr, plant, sc: Scenario):
