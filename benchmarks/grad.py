@@ -107,6 +107,7 @@ def main(argv=None):
         t = time.perf_counter()
         cf = jax.jit(fwd).lower(theta, plants, keys).compile()
         t_cf = time.perf_counter() - t
+        print(f"  (forward compiled in {t_cf:.1f} s)", flush=True)  # before value_and_grad's compile, which may not end
         t = time.perf_counter()
         cg = jax.jit(vg).lower(theta, plants, keys).compile()
         t_cg = time.perf_counter() - t

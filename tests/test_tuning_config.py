@@ -103,3 +103,17 @@ def test_scenario_keys_reach_the_rollout():
     assert sc.robot.mass.dtype == sc.nominal.mass.dtype == "float32"
     assert L.draw(jax.random.PRNGKey(0), 2, sc)[0].mass.dtype == "float32"
     assert L.make_scenario(cfg, mode="continuous", dtype="float64").robot.mass.dtype == "float64"  # the held-out evaluation
+
+
+def test_a_plant_with_other_kinematics_is_refused():
+    """rollout_cost takes the kinematics from the scenario's robot (compile-time constants); a
+    concrete plant with other kinematics is refused naming the field, not silently replaced."""
+    import jax.numpy as jnp
+
+    import marse_jax as mj
+    from tuning import loss as L
+
+    sc = L.make_scenario(C.validate_tuning({"scenario": {"duration": 0.01}}))
+    plant = sc.robot._replace(d=sc.robot.d * 1.1)
+    with pytest.raises(ValueError, match="'d'"):
+        L.rollout_cost(mj.paper_gains(), plant, jax.random.PRNGKey(0), sc, phi=jnp.asarray(0.1))
