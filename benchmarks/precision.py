@@ -24,10 +24,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from tuning.config import atomic_write  # noqa: E402
 
 
-def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0):
+def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0):
     """{'loss_rel', 'cost_rel_max', 'grad_rel', 'grad_cos', 'block_rel'} of float32 against float64;
     with ``perturb`` > 0 also 'grad_rel_perturbed': float64 against float64 with every plant mass
-    scaled by 1 + perturb (how far the gradient moves under a change of rounding size)."""
+    scaled by 1 + perturb (how far the gradient moves under a change of rounding size).
+    ``smooth_plant`` > 0: the plant's Coulomb sign as tanh(qd / smooth_plant) and no backlash play
+    (its non-smooth parts made smooth)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -41,6 +43,9 @@ def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0):
     for dt in ("float64", "float32"):
         cfg = C.validate_tuning({"scenario": {**scen, "duration": horizon, "dtype": dt}, "train": {"seeds": seeds}})
         sc = L.make_scenario(cfg)
+        if smooth_plant > 0:
+            sc = sc._replace(robot=sc.robot._replace(backlash=sc.robot.backlash * 0),
+                             loop=sc.loop._replace(friction_smooth=smooth_plant))
         base = mj.make_gains(dtype=jnp.dtype(dt), **table)
         theta = L.to_theta(base, cfg["train"]["tune"], cfg["train"]["per_joint"])
         plants, keys, _ = L.draw(jax.random.PRNGKey(key), seeds, sc)
@@ -75,6 +80,7 @@ def main(argv=None):
     ap.add_argument("--substeps", type=int, default=1)
     ap.add_argument("--gl-block", type=int, default=64)
     ap.add_argument("--perturb", type=float, default=1e-7, help="relative mass perturbation of the float64 sensitivity run (0: none)")
+    ap.add_argument("--smooth-plant", type=float, default=0.0, help="> 0: tanh(qd / W) for the plant's Coulomb sign, no backlash")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     import jax
@@ -86,12 +92,12 @@ def main(argv=None):
     print(f"{'T [s]':>6} {'loss f64':>10} {'loss rel':>9} {'cost max':>9} {'grad rel':>9} {'cos':>10} {'f64 pert':>9}  worst block")
     rows = []
     for T in args.horizons:
-        r = compare(T, args.seeds, scen, perturb=args.perturb)
+        r = compare(T, args.seeds, scen, perturb=args.perturb, smooth_plant=args.smooth_plant)
         worst = max(r["block_rel"], key=r["block_rel"].get)
         print(f"{T:6.2f} {r['loss_64']:10.5g} {r['loss_rel']:9.2e} {r['cost_rel_max']:9.2e} {r['grad_rel']:9.2e} {r['grad_cos']:10.7f} "
               f"{r.get('grad_rel_perturbed', float('nan')):9.2e}  "
               f"{worst} {r['block_rel'][worst]:.2e}", flush=True)
-        rows.append({"horizon_s": T, "seeds": args.seeds, **scen, **r})
+        rows.append({"horizon_s": T, "seeds": args.seeds, "smooth_plant": args.smooth_plant, **scen, **r})
     if args.json:
         atomic_write(args.json, json.dumps({"device": f"{dev.device_kind} ({dev.platform})", "jax": jax.__version__, "rows": rows}, indent=1))
 

@@ -1,7 +1,7 @@
 """`marse-tune`: gradient-based gain tuning of the closed loop (the README's main job).
 
     marse-tune [--config configs/default.toml] [--out configs/tuned/default.toml] [--steps N]
-               [--seeds N] [--duration S] [--resume]
+               [--seeds N] [--duration S] [--dtype float32] [--resume]
 
 Adam (optax, with global-norm clipping and a cosine schedule) on log-gains; the gradient of the
 batch loss (tuning/loss.py) by reverse mode through the rollout's scan, with block
@@ -31,6 +31,7 @@ def _parse(argv):
     ap.add_argument("--steps", type=int, help="override train.steps")
     ap.add_argument("--seeds", type=int, help="override train.seeds")
     ap.add_argument("--duration", type=float, help="override scenario.duration (s)")
+    ap.add_argument("--dtype", choices=["float64", "float32"], help="override scenario.dtype (training rollouts; evaluation is float64)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt.npz")
     ap.add_argument("--no-report", action="store_true", help="skip the held-out evaluation (tests)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the CMA-ES baseline at equal rollout budget")
@@ -41,7 +42,8 @@ def load_config(args):
     from tuning.config import ConfigError, load_gain_file, load_toml, validate_tuning
 
     cfg = load_toml(args.config)
-    for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration)):
+    for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration),
+                          ("scenario", "dtype", args.dtype)):
         if val is not None:
             cfg.setdefault(sec, {})[key] = val
     cfg = validate_tuning(cfg)
