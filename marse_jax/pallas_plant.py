@@ -24,15 +24,18 @@ kernel would stack its residuals; each acceleration's adjoint by the implicit fu
 the cotangents of inputs that carry a derivative, by symbolic zeros) -- or, with ``ADJOINT = "xla"``,
 the VJP of the XLA form (on a GPU hundreds of XLA kernels per step). Both give the gradients of
 :mod:`marse_jax.plant` (tested against finite differences). The step's adjoint kernel, lowered for
-CUDA in float64 with drawn (traced) parameters as in tuning, is 326 kB of Triton IR against the
-forward kernel's 202 kB (570 kB when it transposed the whole code and gave every parameter's
-cotangent; configs/gpu.toml's value_and_grad then compiled for more than 300 s on an H100).
+CUDA in float64 as configs/gpu.toml's tuning gradient has it (kinematics compiled in), is 286 kB
+of Triton IR against the forward kernel's 177 kB (570 kB when it transposed the whole code and
+gave every parameter's cotangent, 326 kB with all 22 parameter rows as operands); that
+value_and_grad still does not compile within 300 s on an H100 (README, Tuning).
 
 Parameters: when every field the step reads is concrete (closed over), they are compiled into
-the kernel as constants (the form ``benchmarks/suite.py`` times); when any is traced
-(``vmap`` over parameter draws in ``marse-mc`` / ``marse-tune``, or a gradient in them) they all go
-to the kernel as 22 more (..., 7) operands, one set per arm, and their cotangents come from the
-adjoint kernel too (this form is not timed on a GPU yet). Off a GPU the kernels run in Pallas' interpreter
+the kernel as constants (the form ``benchmarks/suite.py`` times); when only the kinematic ones
+(KINEMATIC) are -- parameter draws made inside the vmapped function, as ``tuning.loss`` hands
+them over -- those are compiled in and masses, inertias and friction go to the kernel as 15 more
+(..., 7) operands; when a kinematic one is traced too (``vmap`` over stacked draws, a gradient in
+them) all 22 do. Operand parameters get their cotangents from the adjoint kernel too (these
+forms are not timed on a GPU yet; ``benchmarks/kernel_compile.py`` compiles each kernel alone). Off a GPU the kernels run in Pallas' interpreter
 (correct, slow: for tests).
 """
 from __future__ import annotations
