@@ -26,7 +26,7 @@ the VJP of the XLA form (on a GPU hundreds of XLA kernels per step). Both give t
 :mod:`marse_jax.plant` (tested against finite differences). The step's adjoint kernel, lowered for
 CUDA in float64 as configs/gpu.toml's tuning gradient has it (kinematics compiled in), is 286 kB
 of Triton IR against the forward kernel's 177 kB (570 kB when it transposed the whole code and
-gave every parameter's cotangent, 326 kB with all 22 parameter rows as operands); that
+gave every parameter's cotangent; 326 kB before the kinematics were compiled in); that
 value_and_grad still does not compile within 300 s on an H100 (README, Tuning).
 
 Parameters: when every field the step reads is concrete (closed over), they are compiled into
