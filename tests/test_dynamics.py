@@ -101,7 +101,10 @@ def test_gravity_is_gradient_of_potential():
 
 def test_passive_arm_conserves_energy_rk4():
     """Frictionless, unforced: T + U is constant up to RK4's truncation error, which must shrink
-    like h^4 (a modelling error such as a non-conservative term would not shrink with h)."""
+    like h^4 (a modelling error such as a non-conservative term would not shrink with h).
+    Over 1 s: the passive 7-link arm is chaotic, and over 10 s the trajectories at 1 and 2 ms (or
+    one under other XLA flags, or a model changed by 1e-16) part, so the ratio of their drifts is
+    luck (measured 36, 20, 4.8); over 1 s it is 16.0 (and 15.7 between 0.5 and 1 ms)."""
     p = mj.ideal(_params(True))
     q0 = jnp.array([0.5, 0.8, -0.3, 1.0, 0.2, -0.1, 0.3])
     qd0 = jnp.array([0.5, -0.5, 1.0, 0.0, 0.5, 1.0, -1.0])
@@ -114,15 +117,15 @@ def test_passive_arm_conserves_energy_rk4():
             q, qd = mj.step(p, *carry, zero, h, method="rk4")
             return (q, qd), energy(q, qd)
 
-        _, E = jax.jit(lambda c: jax.lax.scan(body, c, None, length=round(10.0 / h)))((q0, qd0))
+        _, E = jax.jit(lambda c: jax.lax.scan(body, c, None, length=round(1.0 / h)))((q0, qd0))
         assert np.isfinite(np.asarray(E)).all()
         return float(np.abs(np.asarray(E) - E0).max())
 
     d1, d2 = drift(1e-3), drift(2e-3)
     scale = abs(E0) + abs(float(mj.potential_energy(p, q0)))
-    print(f"RK4 passive energy drift over 10 s: {d1:.3e} J at 1 ms, {d2:.3e} J at 2 ms (E0 = {E0:.3f} J)")
-    assert d1 < 1e-5 * scale, f"energy drift {d1:.3e} J over 10 s at 1 ms"
-    assert d2 / d1 > 8.0, f"drift does not shrink like a 4th-order error: {d2:.3e} -> {d1:.3e}"
+    print(f"RK4 passive energy drift over 1 s: {d1:.3e} J at 1 ms, {d2:.3e} J at 2 ms (E0 = {E0:.3f} J)")
+    assert d1 < 1e-6 * scale, f"energy drift {d1:.3e} J over 1 s at 1 ms"
+    assert 12.0 < d2 / d1 < 20.0, f"drift does not shrink like a 4th-order error (x16): {d2:.3e} -> {d1:.3e}"
 
 
 @pytest.mark.parametrize("impl", ["xla", "ffi"])
