@@ -11,8 +11,25 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .params import N_JOINTS, ArmParams
+
+
+def twist(alpha):
+    """(cos alpha, sin alpha) of the DH twists (Table 2), a value within 8 eps of an integer snapped
+    to it: cos(pi/2) is 0, not float64's 6e-17 (float32's -4e-8), so that a kernel with the
+    kinematics compiled in drops the products by it at trace time (pallas_plant) and every form of
+    the model (XLA, Pallas, C++, the MJCF's body positions) has the same exact zeros. NumPy in,
+    NumPy out."""
+    xp = np if isinstance(alpha, (float, np.floating, np.ndarray)) else jnp
+    tol = 8 * np.finfo(xp.result_type(alpha)).eps
+
+    def snap(x):
+        r = xp.floor(x + 0.5)  # (round has no Triton lowering)
+        return xp.where(xp.abs(x - r) < tol, r, x)
+
+    return snap(xp.cos(alpha)), snap(xp.sin(alpha))
 
 
 def link_transforms(params: ArmParams, q):
@@ -21,7 +38,7 @@ def link_transforms(params: ArmParams, q):
     Table 2: frame i = frame i-1 . RotX(alpha_{i-1}) . TransX(a_{i-1}) . RotZ(theta_i) . TransZ(d_i).
     """
     th = q + params.theta_offset
-    ca, sa = jnp.cos(params.alpha), jnp.sin(params.alpha)
+    ca, sa = twist(params.alpha)
     ct, st = jnp.cos(th), jnp.sin(th)
     zero, one = jnp.zeros_like(th), jnp.ones_like(th)
     # RotX(alpha) @ RotZ(theta)
@@ -132,7 +149,7 @@ def _links(params: ArmParams, q):
     """Per link: R_{i-1,i} (9-tuple), p_{i-1,i}, com, inertia (9-tuple), mass, as scalars."""
     th = q + params.theta_offset
     ct, st = jnp.cos(th), jnp.sin(th)
-    ca, sa = jnp.cos(params.alpha), jnp.sin(params.alpha)
+    ca, sa = twist(params.alpha)
     out = []
     for i in range(N_JOINTS):
         R = (ct[i], -st[i], 0.0, ca[i] * st[i], ca[i] * ct[i], -sa[i], sa[i] * st[i], sa[i] * ct[i], ca[i])

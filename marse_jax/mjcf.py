@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .dynamics import twist
 from .params import N_JOINTS, ArmParams, validate_params
 
 
@@ -66,7 +67,8 @@ def to_mjcf(
     indent = "    "
     for i in range(N_JOINTS):
         al, a, d, off = P["alpha"][i], P["a"][i], P["d"][i], P["theta_offset"][i]
-        pos = np.array([a, -np.sin(al) * d, np.cos(al) * d])
+        ca, sa = twist(np.float64(al))  # cos(pi/2) = 0, as in the other forms of the model
+        pos = np.array([a, -sa * d, ca * d])
         quat = _quat_rx_rz(al, off)
         lines.append(f'{indent}<body name="link{i + 1}" pos="{_fmt(pos)}" quat="{_fmt(quat)}">')
         ind2 = indent + "  "

@@ -24,8 +24,8 @@ kernel would stack its residuals; each acceleration's adjoint by the implicit fu
 the cotangents of inputs that carry a derivative, by symbolic zeros) -- or, with ``ADJOINT = "xla"``,
 the VJP of the XLA form (on a GPU hundreds of XLA kernels per step). Both give the gradients of
 :mod:`marse_jax.plant` (tested against finite differences). The step's adjoint kernel, lowered for
-CUDA in float64 as configs/gpu.toml's tuning gradient has it (kinematics compiled in), is 286 kB
-of Triton IR against the forward kernel's 177 kB (570 kB when it transposed the whole code and
+CUDA in float64 as configs/gpu.toml's tuning gradient has it (kinematics compiled in, the
+twists' exact zeros dropped), is 238 kB of Triton IR against the forward kernel's 152 kB (570 kB when it transposed the whole code and
 gave every parameter's cotangent; 326 kB before the kinematics were compiled in); that
 value_and_grad still does not compile within 300 s on an H100 (README, Tuning).
 
@@ -100,10 +100,9 @@ class _Arm:
     vectors (kernel operands). ``ca``/``sa``: cos/sin of the twist."""
 
     def __init__(self, alpha, a, d, offset, g, links, fv=None, fc=None, constant=False):
-        cos, sin = (np.cos, np.sin) if constant else (jnp.cos, jnp.sin)
-        self.ca, self.sa = [cos(x) for x in alpha], [sin(x) for x in alpha]
-        if constant:
-            self.ca, self.sa = [float(x) for x in self.ca], [float(x) for x in self.sa]
+        # dynamics.twist: cos(pi/2) is 0; compiled in, D._mul then drops the products by it
+        tw = [D.twist(np.float64(x) if constant else x) for x in alpha]
+        self.ca, self.sa = [float(c) if constant else c for c, _ in tw], [float(s) if constant else s for _, s in tw]
         self.a, self.d, self.offset, self.g, self.links, self.fv, self.fc = a, d, offset, g, links, fv, fc
 
     @classmethod

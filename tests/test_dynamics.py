@@ -205,7 +205,9 @@ def test_grad_through_dynamics_matches_finite_difference():
     q, qd = jnp.asarray(q[0]), jnp.asarray(qd[0])
     f = lambda mass: jnp.sum(mj.forward_dynamics(p._replace(mass=mass), q, qd, jnp.ones(7)) ** 2)
     g = jax.grad(f)(p.mass)
-    eps = 1e-6
+    # eps = 1e-4: the central difference's error is 1e-8..2e-8 relative for all three masses; at
+    # 1e-6 rounding in f (~1e-6 relative there) decides whether it passes
+    eps = 1e-4
     for i in (1, 3, 6):
         e = jnp.zeros(7).at[i].set(eps)
         fd = (f(p.mass + e) - f(p.mass - e)) / (2 * eps)
@@ -232,3 +234,19 @@ def test_forward_dynamics_vjp_matches_finite_differences_in_state_and_torque():
                 args_m[arg] = args_m[arg] - e
                 fd = (f(*args_p) - f(*args_m)) / (2 * eps)
                 np.testing.assert_allclose(g[i], fd, rtol=1e-5, atol=1e-6 * max(1.0, abs(float(fd))))
+
+
+def test_twist_has_the_exact_zeros_and_nothing_else_moves():
+    """dynamics.twist: cos/sin of the DH twists with cos(+-pi/2) = 0 and sin = +-1 exactly, in
+    float64 and float32, NumPy and JAX; other angles as np.cos / np.sin give them."""
+    from marse_jax.dynamics import twist
+
+    half = np.array([np.pi / 2, -np.pi / 2, 0.0, np.pi])
+    for x in (half, jnp.asarray(half), jnp.asarray(half, jnp.float32)):
+        c, s = twist(x)
+        np.testing.assert_array_equal(np.asarray(c), [0.0, 0.0, 1.0, -1.0])
+        np.testing.assert_array_equal(np.asarray(s), [1.0, -1.0, 0.0, 0.0])
+    other = np.array([0.3, -1.2, 1.5707, 3.0])
+    c, s = twist(jnp.asarray(other))
+    np.testing.assert_allclose(np.asarray(c), np.cos(other), rtol=1e-15, atol=0)
+    np.testing.assert_allclose(np.asarray(s), np.sin(other), rtol=1e-15, atol=0)

@@ -118,7 +118,10 @@ def test_rollout_with_ffi_backend_equals_native():
     key = jax.random.key(0)
     a = mj.rollout(p, p, ctrl, g, ref, 0.5, key, cfg=cfg, options=opts)
     b = mj.rollout(p, p, ctrl, g, ref, 0.5, key, cfg=cfg, options=opts, backend="ffi")
-    np.testing.assert_allclose(b.q, a.q, atol=1e-10)
+    # the loop (the paper's gains) amplifies the steps' rounding differences to 0.7e-9 rad over 500
+    # steps (1.7e-9 before cos(pi/2) was snapped to 0); the viscous friction scaled by 0.999 in one
+    # form moves q by 2.3 rad
+    np.testing.assert_allclose(b.q, a.q, rtol=0, atol=1e-8)
     assert float(jnp.max(jnp.abs(a.q))) > 1e-2
     with pytest.raises(ValueError, match="continuous"):
         mj.rollout(p, p, ctrl, g, ref, 0.1, key, cfg=mj.LoopConfig(mode="continuous"), backend="ffi")

@@ -24,6 +24,7 @@
 //   (row-major, about the COM, in link frame), friction_viscous, friction_coulomb; then gravity[3].
 #include <cmath>
 #include <cstdint>
+#include <limits>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -67,11 +68,18 @@ struct Arm {
   T ca[kN], sa[kN], off[kN], p[kN][3], c[kN][3], I[kN][9], m[kN], fv[kN], fc[kN], g[3];
 };
 
+// dynamics.twist: cos / sin of a twist within 8 eps of an integer is that integer (cos(pi/2) = 0)
+template <typename T>
+T snap(T x) {
+  const T r = std::floor(x + T(0.5));
+  return std::abs(x - r) < T(8) * std::numeric_limits<T>::epsilon() ? r : x;
+}
+
 template <typename T>
 void arm_of(const T* P, Arm<T>& A) {
   for (int i = 0; i < kN; ++i) {
     const T* l = P + kPerLink * i;
-    A.ca[i] = std::cos(l[0]), A.sa[i] = std::sin(l[0]), A.off[i] = l[3];
+    A.ca[i] = snap(std::cos(l[0])), A.sa[i] = snap(std::sin(l[0])), A.off[i] = l[3];
     A.p[i][0] = l[1], A.p[i][1] = -A.sa[i] * l[2], A.p[i][2] = A.ca[i] * l[2];
     A.m[i] = l[4];
     for (int k = 0; k < 3; ++k) A.c[i][k] = l[5 + k];
