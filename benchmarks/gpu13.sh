@@ -1,5 +1,5 @@
 # Where configs/gpu.toml's compile time goes (issue 5; gpu12.sh: value_and_grad not compiled in
-# 300 s, the tuning forward alone 61 s in float32, > 200 s in float64): every Pallas kernel of the
+# 300 s; the tuning forward alone 61 s in float32, forward + gradient > 200 s in float64): every Pallas kernel of the
 # tuning gradient compiled alone, per parameter form and dtype, each line printed when done; then
 # with L2=seconds the float32 tuning run, with L3 the grad.py rows at 1 and 5 s: `L2=300 bash benchmarks/gpu13.sh`.
 TAIL_DEFAULT=30; source benchmarks/gpu_common.sh
