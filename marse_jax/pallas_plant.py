@@ -25,9 +25,10 @@ the cotangents of inputs that carry a derivative, by symbolic zeros) -- or, with
 the VJP of the XLA form (on a GPU hundreds of XLA kernels per step). Both give the gradients of
 :mod:`marse_jax.plant` (tested against finite differences). The step's adjoint kernel, lowered for
 CUDA in float64 as configs/gpu.toml's tuning gradient has it (kinematics compiled in, the
-twists' exact zeros dropped), is 238 kB of Triton IR against the forward kernel's 152 kB (570 kB when it transposed the whole code and
-gave every parameter's cotangent; 326 kB before the kinematics were compiled in); that
-value_and_grad still does not compile within 300 s on an H100 (README, Tuning).
+twists' exact zeros dropped), is 238 kB of Triton IR against the forward kernel's 152 kB
+(570 kB when it transposed the whole code and gave every parameter's cotangent; 326 kB before
+the kinematics were compiled in, when that value_and_grad did not compile within 300 s on an
+H100: README, Tuning; the present form's compile time is not measured).
 
 Parameters: when every field the step reads is concrete (closed over), they are compiled into
 the kernel as constants (the form ``benchmarks/suite.py`` times); when only the kinematic ones
