@@ -2,6 +2,7 @@
 
     python benchmarks/kernel_compile.py [--dtypes float32 float64] [--forms constant kinematic traced]
                                         [--kernels step step_adjoint id id_adjoint] [--batch 1024] [--json FILE]
+                                        [--jobs N]
 
 One call of ``pallas_plant.step`` (semi-implicit Euler, as configs/gpu.toml) or
 ``pallas_plant.inverse_dynamics`` on a batch of arms, vmapped, jitted and compiled (lower +
@@ -11,7 +12,10 @@ compiled in (the suite's form), "kinematic" -- the kinematics compiled in, masse
 friction traced per arm (what tuning hands over), "traced" -- all 22 rows per arm. Each line is
 printed as soon as it is compiled, cheapest cases first, so a run stopped at its time limit still
 says which case it was in. configs/gpu.toml's value_and_grad did not compile within 300 s on an
-H100 (benchmarks/gpu12.sh): this says which kernel and form the time goes to. On a CPU the
+H100 (benchmarks/gpu12.sh): this says which kernel and form the time goes to. ``--jobs N``:
+every case in its own process, N at a time (a kernel's Triton/ptxas compile is one thread; on a
+16-core device machine the cases overlap, each line printed as its process ends; compile times
+then include contention for the CPU). On a CPU the
 kernels run in Pallas' interpreter: times there say nothing about a GPU.
 """
 from __future__ import annotations
@@ -74,22 +78,52 @@ def main(argv=None):
                     choices=["id", "step", "id_adjoint", "step_adjoint"])
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--json")
+    ap.add_argument("--jobs", type=int, default=1, help="cases compiled at once, each in its own process")
+    ap.add_argument("--one", nargs=3, metavar=("DTYPE", "KERNEL", "FORM"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", True)
     dev = jax.devices()[0]
     print(f"device {dev.device_kind} ({dev.platform}), batch {args.batch}, compile only", flush=True)
+    if args.one:  # a worker of --jobs: one case, one JSON line
+        dt, kernel, form = args.one
+        s, calls = case(kernel, form, dt, args.batch)
+        print(json.dumps({"dtype": dt, "kernel": kernel, "form": form, "compile_s": s, "triton_calls": calls}), flush=True)
+        return
+    cases = [(dt, k, f) for dt in args.dtypes for k in args.kernels for f in args.forms]
     rows = []
-    for dt in args.dtypes:
-        for kernel in args.kernels:
-            for form in args.forms:
-                s, calls = case(kernel, form, dt, args.batch)
-                print(f"{dt:8s} {kernel:13s} {form:10s} {s:8.1f} s  ({calls} Triton calls)", flush=True)
-                rows.append({"dtype": dt, "kernel": kernel, "form": form, "compile_s": s, "triton_calls": calls})
-                if args.json:  # after every case: a run stopped at its limit keeps what it measured
-                    atomic_write(args.json, json.dumps({"device": f"{dev.device_kind} ({dev.platform})", "jax": jax.__version__,
-                                                        "batch": args.batch, "rows": rows}, indent=1))
+
+    def record(row):
+        print(f"{row['dtype']:8s} {row['kernel']:13s} {row['form']:10s} {row['compile_s']:8.1f} s  ({row['triton_calls']} Triton calls)",
+              flush=True)
+        rows.append(row)
+        if args.json:  # after every case: a run stopped at its limit keeps what it measured
+            atomic_write(args.json, json.dumps({"device": f"{dev.device_kind} ({dev.platform})", "jax": jax.__version__,
+                                                "batch": args.batch, "jobs": args.jobs, "rows": rows}, indent=1))
+
+    if args.jobs <= 1:
+        for dt, kernel, form in cases:
+            s, calls = case(kernel, form, dt, args.batch)
+            record({"dtype": dt, "kernel": kernel, "form": form, "compile_s": s, "triton_calls": calls})
+        return
+    import subprocess
+
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")  # compile only: no process holds the GPU's memory
+    pending, running = list(cases), []
+    while pending or running:
+        while pending and len(running) < args.jobs:
+            c = pending.pop(0)
+            cmd = [sys.executable, os.path.abspath(__file__), "--one", *c, "--batch", str(args.batch)]
+            running.append((c, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)))
+        time.sleep(0.5)
+        for c, p in [r for r in running if r[1].poll() is not None]:
+            running.remove((c, p))
+            out = p.stdout.read().strip().splitlines()
+            if p.returncode == 0 and out:
+                record(json.loads(out[-1]))
+            else:
+                print(f"{c[0]:8s} {c[1]:13s} {c[2]:10s} failed (rc {p.returncode})", flush=True)
 
 
 if __name__ == "__main__":
