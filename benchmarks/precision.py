@@ -24,12 +24,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from tuning.config import atomic_write  # noqa: E402
 
 
-def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0):
+def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0, per_draw=False):
     """{'loss_rel', 'cost_rel_max', 'grad_rel', 'grad_cos', 'block_rel'} of float32 against float64;
     with ``perturb`` > 0 also 'grad_rel_perturbed': float64 against float64 with every plant mass
     scaled by 1 + perturb (how far the gradient moves under a change of rounding size).
     ``smooth_plant`` > 0: the plant's Coulomb sign as tanh(qd / smooth_plant) and no backlash play
-    (its non-smooth parts made smooth)."""
+    (its non-smooth parts made smooth). ``per_draw``: also each rollout's own gradient (norms, and
+    its float32 / perturbed error) -- 'draw_norm_64', 'draw_norm_32', 'draw_rel', 'draw_rel_perturbed'."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -50,13 +51,18 @@ def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0)
         theta = L.to_theta(base, cfg["train"]["tune"], cfg["train"]["per_joint"])
         plants, keys, _ = L.draw(jax.random.PRNGKey(key), seeds, sc)
         vg = jax.jit(lambda th, p, k: jax.value_and_grad(L.batch_loss, has_aux=True)(th, base, p, k, jnp.asarray(phi, dt), sc))
+        one = lambda th, p, k: L.rollout_cost(L.from_theta(th, base), p, k, sc, jnp.asarray(phi, dt))[0]
+        each = jax.jit(jax.vmap(jax.grad(one), in_axes=(None, 0, 0)))  # every rollout's own gradient
         runs = [(dt, plants)]
         if dt == "float64" and perturb:  # the float64 gradient's own sensitivity: masses scaled by 1 + perturb
             runs.append(("perturbed", plants._replace(mass=plants.mass * (1 + perturb))))
         for name, p in runs:
             (loss, (costs, _)), grad = vg(theta, p, keys)
             res[name] = (float(loss), np.asarray(costs, np.float64), {k: np.asarray(v, np.float64) for k, v in grad.items()})
-    (l64, c64, g64), (l32, c32, g32) = res["float64"], res["float32"]
+            if per_draw:
+                g = each(theta, p, keys)
+                res[name] += (np.concatenate([np.asarray(g[k], np.float64).reshape(seeds, -1) for k in sorted(g)], 1),)
+    (l64, c64, g64), (l32, c32, g32) = res["float64"][:3], res["float32"][:3]
     flat = lambda g: np.concatenate([g[k].ravel() for k in sorted(g64)])
     a, b = flat(g64), flat(g32)
     out = {"loss_64": l64, "loss_32": l32, "loss_rel": abs(l32 - l64) / abs(l64),
@@ -68,6 +74,13 @@ def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0)
         c = flat(res["perturbed"][2])
         out.update(perturb=perturb, grad_rel_perturbed=float(np.linalg.norm(a - c) / np.linalg.norm(a)),
                    loss_rel_perturbed=abs(res["perturbed"][0] - l64) / abs(l64))
+    if per_draw:
+        d64, d32 = res["float64"][3], res["float32"][3]
+        n64 = np.linalg.norm(d64, axis=1)
+        out.update(draw_norm_64=n64.tolist(), draw_norm_32=np.linalg.norm(d32, axis=1).tolist(),
+                   draw_rel=(np.linalg.norm(d32 - d64, axis=1) / n64).tolist())
+        if perturb:
+            out["draw_rel_perturbed"] = (np.linalg.norm(res["perturbed"][3] - d64, axis=1) / n64).tolist()
     return out
 
 
@@ -81,6 +94,7 @@ def main(argv=None):
     ap.add_argument("--gl-block", type=int, default=64)
     ap.add_argument("--perturb", type=float, default=1e-7, help="relative mass perturbation of the float64 sensitivity run (0: none)")
     ap.add_argument("--smooth-plant", type=float, default=0.0, help="> 0: tanh(qd / W) for the plant's Coulomb sign, no backlash")
+    ap.add_argument("--per-draw", action="store_true", help="also every rollout's own gradient: norms and errors per draw")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     import jax
@@ -92,11 +106,16 @@ def main(argv=None):
     print(f"{'T [s]':>6} {'loss f64':>10} {'loss rel':>9} {'cost max':>9} {'grad rel':>9} {'cos':>10} {'f64 pert':>9}  worst block")
     rows = []
     for T in args.horizons:
-        r = compare(T, args.seeds, scen, perturb=args.perturb, smooth_plant=args.smooth_plant)
+        r = compare(T, args.seeds, scen, perturb=args.perturb, smooth_plant=args.smooth_plant, per_draw=args.per_draw)
         worst = max(r["block_rel"], key=r["block_rel"].get)
         print(f"{T:6.2f} {r['loss_64']:10.5g} {r['loss_rel']:9.2e} {r['cost_rel_max']:9.2e} {r['grad_rel']:9.2e} {r['grad_cos']:10.7f} "
               f"{r.get('grad_rel_perturbed', float('nan')):9.2e}  "
               f"{worst} {r['block_rel'][worst]:.2e}", flush=True)
+        if args.per_draw:
+            fmt = lambda xs: " ".join(f"{x:9.3g}" for x in xs)
+            print(f"  per draw |grad| f64  {fmt(r['draw_norm_64'])}\n  per draw |grad| f32  {fmt(r['draw_norm_32'])}\n"
+                  f"  per draw f32 rel     {fmt(r['draw_rel'])}"
+                  + (f"\n  per draw f64 pert    {fmt(r['draw_rel_perturbed'])}" if "draw_rel_perturbed" in r else ""), flush=True)
         rows.append({"horizon_s": T, "seeds": args.seeds, "smooth_plant": args.smooth_plant, **scen, **r})
     if args.json:
         atomic_write(args.json, json.dumps({"device": f"{dev.device_kind} ({dev.platform})", "jax": jax.__version__, "rows": rows}, indent=1))
