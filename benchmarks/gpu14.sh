@@ -10,7 +10,7 @@ for dt in float32 float64; do
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 timeout ${LT:-560} python -m tuning.tune --config configs/gpu.toml --dtype $dt \
     --out /tmp/gpu_$dt.toml --no-baseline --no-report > $OUT/tune_gpu_$dt.log 2>&1 &
 done
-[ "${L1:-530}" != 0 ] && t ${L1:-530} python benchmarks/kernel_compile.py --forms constant kinematic --jobs ${JOBS:-8} --json $OUT/kernel_compile_gpu.json
+[ "${L1:-530}" != 0 ] && t ${L1:-530} python benchmarks/kernel_compile.py --forms constant kinematic drawn --kernels ${KERNELS:-step step_adjoint} --jobs ${JOBS:-12} --json $OUT/kernel_compile_gpu.json
 pkill -f kernel_compile.py
 wait
 for dt in float32 float64; do echo "=== tune $dt"; grep -v "Warning\|ArmParams\|warp" $OUT/tune_gpu_$dt.log | tail -15; done

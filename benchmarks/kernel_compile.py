@@ -9,7 +9,9 @@ One call of ``pallas_plant.step`` (semi-implicit Euler, as configs/gpu.toml) or
 compile, nothing run), or its reverse mode (``jax.vjp`` with respect to the state: the adjoint
 kernel, with the forward kernel it needs). Parameter forms: "constant" -- every parameter
 compiled in (the suite's form), "kinematic" -- the kinematics compiled in, masses, inertias and
-friction traced per arm (what tuning hands over), "traced" -- all 22 rows per arm. Each line is
+friction traced per arm (what tuning handed over before draws.Family), "drawn" -- a
+draws.Family's draw (what tuning hands over: the family compiled in, two scalars per arm),
+"traced" -- all 22 rows per arm. Each line is
 printed as soon as it is compiled, cheapest cases first, so a run stopped at its time limit still
 says which case it was in. configs/gpu.toml's value_and_grad did not compile within 300 s on an
 H100 (benchmarks/gpu12.sh): this says which kernel and form the time goes to. ``--jobs N``:
@@ -48,6 +50,10 @@ def case(kernel, form, dtype, batch):
         params = lambda s: robot
     elif form == "kinematic":  # drawn inside the vmapped function: the kinematic fields stay closed over
         params = lambda s: mj.scale_params(robot, s, s)
+    elif form == "drawn":  # a draws.Family's draw (tuning.loss.draw's): the family compiled in, z = (body mass, friction scale) per arm
+        base = jax.tree.map(lambda x: jnp.asarray(x, dtype), mj.etsmarse_params())
+        fam = mj.draws.Family(lambda z: mj.scale_params(mj.add_human_arm(base, z[0]), 1.0, z[1]), 2)
+        params = lambda s: fam(jnp.stack([75.0 * s, s]))
     else:
         drawn = jax.vmap(lambda s: mj.scale_params(robot, s, s))(scale)
         params = None
@@ -73,7 +79,7 @@ def case(kernel, form, dtype, batch):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
-    ap.add_argument("--forms", nargs="+", default=["constant", "kinematic", "traced"], choices=["constant", "kinematic", "traced"])
+    ap.add_argument("--forms", nargs="+", default=["constant", "kinematic", "traced"], choices=["constant", "kinematic", "drawn", "traced"])
     ap.add_argument("--kernels", nargs="+", default=["id", "step", "id_adjoint", "step_adjoint"],
                     choices=["id", "step", "id_adjoint", "step_adjoint"])
     ap.add_argument("--batch", type=int, default=1024)

@@ -1,7 +1,7 @@
 """marse-jax: differentiable simulation and gain tuning of the ETS-MARSE exoskeleton.
 
 Public names are re-exported here; the modules hold one topic each:
-``params`` (the arm's parameter pytree), ``dynamics`` (kinematics, M, C, G), ``plant``
+``params`` (the arm's parameter pytree), ``draws`` (plant draws as an affine family of a few scalars), ``dynamics`` (kinematics, M, C, G), ``plant``
 (non-idealities and the integration step), ``mjcf`` (the MuJoCo model of the same arm),
 ``fractional`` (Grunwald-Letnikov operators), ``controllers`` (FPID, NFSMC, NCFPIDSMC and
 baselines), ``references``, ``loop`` (the closed loop, two modes, native or MJX plant),
@@ -43,3 +43,4 @@ from .metrics import compute_metrics as compute_metrics
 from .loop import LoopConfig as LoopConfig
 from .loop import Trajectory as Trajectory
 from .loop import rollout as rollout
+from . import draws as draws

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import dynamics, plant
+from . import draws, dynamics, plant
 from .controllers import ControlOptions, Controller, Gains, LawContext
 from .params import N_JOINTS, ArmParams
 
@@ -179,6 +179,8 @@ def rollout(
 def _rollout(plant_params, nominal, controller, gains, reference, duration, key, cfg, options, q0, qd0, backend,
              mjx_model, disturbance_scale) -> Trajectory:
     cfg.validate()
+    if backend != "pallas":  # a draws.Drawn reaches the Pallas plant step as such (its family compiled in), else as its ArmParams
+        plant_params = draws.params_of(plant_params)
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")
     if backend == "fused":

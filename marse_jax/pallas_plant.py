@@ -50,6 +50,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from . import dynamics as D
 from . import plant
+from .draws import Drawn
 from .params import N_JOINTS, ArmParams
 
 ROWS = 8  # joints padded to a power of two (Triton block shapes)
@@ -128,10 +129,45 @@ class _Arm:
         links, fv, fc = cls._dynamic(rows)
         return cls(fl(K["alpha"]), fl(K["a"]), fl(K["d"]), fl(K["theta_offset"]), tuple(fl(K["gravity"])), links, fv, fc, constant=True)
 
+    @classmethod
+    def from_family(cls, F, rows, friction=True):
+        """A draws.Family's arm at the per-arm coefficients z (``rows[k][0]`` is z_k): the
+        kinematics and every inertial entry no coefficient moves compiled in, the others affine in
+        z, then mass, COM = h / m and the inertia about the COM = I_o - m (|c|^2 E - c c^T) (draws'
+        module docstring) -- for the links a draw changes; the others exactly the constants."""
+        z = [r[0] for r in rows]
+        P = F.base
+        aff = lambda name, idx: _affine(F.p0[name][idx], [(zk, c[name][idx]) for zk, c in zip(z, F.coef)])
+        links = []
+        for i in range(N_JOINTS):
+            if all(not np.any(c[n][i]) for c in F.coef for n in ("m", "h", "I_o")):
+                links.append((float(P.mass[i]), tuple(float(P.com[i, k]) for k in range(3)),
+                              tuple(float(P.inertia[i, r, k]) for r in range(3) for k in range(3))))
+                continue
+            m = aff("m", i)
+            c = tuple(0.0 if D._is0(h) else h / m for h in (aff("h", (i, k)) for k in range(3)))
+            cc = D._sum([D._mul(ck, ck) for ck in c])
+            I = tuple(D._sum([aff("I_o", (i, r, k)), D._neg(D._mul(m, D._sum([cc if r == k else 0.0, D._neg(D._mul(c[r], c[k]))])))])
+                      for r in range(3) for k in range(3))
+            links.append((m, c, I))
+        fv = [aff("fv", j) for j in range(N_JOINTS)] if friction else None
+        fc = [aff("fc", j) for j in range(N_JOINTS)] if friction else None
+        fl = lambda x: [float(v) for v in np.asarray(x)]
+        return cls(fl(P.alpha), fl(P.a), fl(P.d), fl(P.theta_offset), tuple(fl(P.gravity)), links, fv, fc, constant=True)
+
     @staticmethod
     def _dynamic(rows):
         links = [(rows[0][i], tuple(rows[1 + k][i] for k in range(3)), tuple(rows[4 + k][i] for k in range(9))) for i in range(N_JOINTS)]
         return (links,) + ((rows[13], rows[14]) if len(rows) > 13 else (None, None))
+
+
+def _affine(c0, terms):
+    """c0 + sum z c (c0, c Python floats; z (block,) vectors): a Python float where no c is nonzero."""
+    out = float(c0)
+    for zk, ck in terms:
+        if ck != 0.0:
+            out = D._sum([out, zk * float(ck)])
+    return out
 
 
 def _links(arm: _Arm, q):
@@ -320,10 +356,17 @@ def _kinematic_rows(K, like):
     return [jnp.broadcast_to(jnp.asarray(r, like.dtype), like.shape) for r in rows]
 
 
-def _parameter_source(P, K, friction):
+def _parameter_source(P, K, friction, F=None):
     """(arm, params, n): the kernel code's parameters from its operand rows (an _Arm), the XLA
     form's (an ArmParams) and the number of operand rows, for parameters all compiled in (``P``),
-    the kinematic ones compiled in (``K``) or none."""
+    the kinematic ones compiled in (``K``), a draws.Family's draw (``F``: its k coefficients the
+    rows) or none."""
+    if F is not None:
+        def params(rows, dt):
+            z = jnp.stack([r[..., 0] for r in rows], -1)
+            return jax.tree.map(lambda x: jnp.asarray(x, dt), F.make(z))
+
+        return (lambda rows: _Arm.from_family(F, rows, friction)), params, F.k
     if P is not None:
         return (lambda rows: _Arm.from_constants(P)), (lambda rows, dt: _constant_params(P, dt)), 0
     n = N_OPERANDS if friction else N_OPERANDS_ID
@@ -404,12 +447,13 @@ def _kernel_op(fn, back, xla, n_in: int, n_out: int, block: int, interpret: bool
 
 
 @functools.lru_cache(maxsize=64)
-def _step_op(key, kin, h: float, method: str, smooth: float, block: int, interpret: bool, adjoint: str):
+def _step_op(key, kin, fam, h: float, method: str, smooth: float, block: int, interpret: bool, adjoint: str):
     """The step as a custom_vjp op of (q, v, f[, the parameter operands]); ``key``: the compiled-in
     parameters, or None when they come as operands -- all N_OPERANDS, or with ``kin`` (the
-    compiled-in kinematic parameters) the N_OPERANDS - N_KINEMATIC others."""
+    compiled-in kinematic parameters) the N_OPERANDS - N_KINEMATIC others, or with ``fam`` (a
+    draws.Family) its k coefficients."""
     unkey = lambda k: _unkey(k) if k is not None else None  # NumPy arrays: a jnp array made here would be a tracer of the first caller's trace
-    arm, params, n = _parameter_source(unkey(key), unkey(kin), friction=True)
+    arm, params, n = _parameter_source(unkey(key), unkey(kin), friction=True, F=fam)
     fn = lambda q, v, f, *rows: _integrate(arm(rows), q, v, f, h, method, smooth)
     # the adjoint runs RK4's stages written out (a loop's VJP inside a kernel would stack its
     # residuals) and the accelerations' implicit-function adjoint
@@ -425,9 +469,9 @@ def _step_op(key, kin, h: float, method: str, smooth: float, block: int, interpr
 
 
 @functools.lru_cache(maxsize=64)
-def _id_op(key, kin, block: int, interpret: bool, adjoint: str):
+def _id_op(key, kin, fam, block: int, interpret: bool, adjoint: str):
     unkey = lambda k: _unkey(k) if k is not None else None
-    arm, params, n = _parameter_source(unkey(key), unkey(kin), friction=False)
+    arm, params, n = _parameter_source(unkey(key), unkey(kin), friction=False, F=fam)
     fn = lambda q, v, a, *rows: (_id(arm(rows), q, v, a),)
 
     def xla(q, v, a, *rows):
@@ -458,19 +502,27 @@ def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_
     ``adjoint``: how reverse mode runs (default ADJOINT: "kernel" or "xla")."""
     if method not in plant.METHODS:
         raise ValueError(f"step: method={method!r} is not one of {plant.METHODS}")
-    key, kin = _keys(params, DYNAMIC)
-    dt = jnp.result_type(q, qd, tau)
-    q, qd, tau, external, *rows = _prepare(q, qd, tau, external, *(_operands(params, dt, kinematic=kin is None) if key is None else []))
-    op = _step_op(key, kin, float(h), method, float(friction_smooth), int(block), _interpret(interpret), adjoint or ADJOINT)
+    key, kin, fam, rows = _sources(params, DYNAMIC, jnp.result_type(q, qd, tau), friction=True)
+    q, qd, tau, external, *rows = _prepare(q, qd, tau, external, *rows)
+    op = _step_op(key, kin, fam, float(h), method, float(friction_smooth), int(block), _interpret(interpret), adjoint or ADJOINT)
     return op(q, qd, tau - external, *rows)
 
 
 def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=None, adjoint=None):
     """:func:`marse_jax.dynamics.inverse_dynamics` (tau = M qdd + C qd + G, eq 2) as one Pallas kernel."""
-    key, kin = _keys(params, ("mass", "com", "inertia"))
-    dt = jnp.result_type(q, qd, qdd)
-    q, qd, qdd, *rows = _prepare(q, qd, qdd, *(_operands(params, dt, friction=False, kinematic=kin is None) if key is None else []))
-    return _id_op(key, kin, int(block), _interpret(interpret), adjoint or ADJOINT)(q, qd, qdd, *rows)
+    key, kin, fam, rows = _sources(params, ("mass", "com", "inertia"), jnp.result_type(q, qd, qdd), friction=False)
+    q, qd, qdd, *rows = _prepare(q, qd, qdd, *rows)
+    return _id_op(key, kin, fam, int(block), _interpret(interpret), adjoint or ADJOINT)(q, qd, qdd, *rows)
+
+
+def _sources(params, dynamic, dt, friction):
+    """(key, kin, family, operand rows) of the parameters (ArmParams or a draws.Drawn): see _keys;
+    a Drawn's family is compiled in and its z are the rows (z_k repeated over the joints)."""
+    if isinstance(params, Drawn):
+        z = jnp.asarray(params.z, dt)
+        return None, None, params.family, [jnp.broadcast_to(z[..., k, None], z.shape[:-1] + (N_JOINTS,)) for k in range(z.shape[-1])]
+    key, kin = _keys(params, dynamic)
+    return key, kin, None, (_operands(params, dt, friction=friction, kinematic=kin is None) if key is None else [])
 
 
 def _keys(params: ArmParams, dynamic):

@@ -114,15 +114,22 @@ def from_theta(theta, base: Gains) -> Gains:
 # ---- draws and cost --------------------------------------------------------------------------------
 
 
+def family(sc: Scenario):
+    """The scenario's plant draws as a marse_jax.draws.Family of z = (body mass, friction scale):
+    ``scale_params(add_human_arm(sc.robot, z[0]), 1, z[1])``."""
+    return mj.draws.Family(lambda z: mj.scale_params(mj.add_human_arm(sc.robot, z[0]), 1.0, z[1]), 2)
+
+
 def draw(key, n: int, sc: Scenario):
     """n plant draws (body mass and friction scale, uniform) and n noise keys, stacked. Drawn in
     the widest float enabled, rounded to the scenario's dtype: float32 and float64 scenarios get
-    the same draws (to rounding)."""
+    the same draws (to rounding). The plants are :func:`family`'s draws (marse_jax.draws.Drawn:
+    they read as ArmParams; the Pallas kernels compile the family in and take only z per arm)."""
     kb, kf, kn = jax.random.split(key, 3)
     wide, dt = jax.dtypes.canonicalize_dtype(jnp.float64), sc.robot.mass.dtype
     bm = jax.random.uniform(kb, (n,), minval=sc.body_mass[0], maxval=sc.body_mass[1], dtype=wide).astype(dt)
     fs = jax.random.uniform(kf, (n,), minval=sc.friction_scale[0], maxval=sc.friction_scale[1], dtype=wide).astype(dt)
-    plants = jax.vmap(lambda b, f: mj.scale_params(mj.add_human_arm(sc.robot, b), 1.0, f))(bm, fs)
+    plants = family(sc)(jnp.stack([bm, fs], -1))
     return plants, jax.random.split(kn, n), {"body_mass": bm, "friction_scale": fs}
 
 
@@ -135,15 +142,24 @@ def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=Fa
     kinematic fields (FIXED) are taken from ``sc.robot``, constants of the compiled program, so
     that the Pallas kernels compile them in (pallas_plant: kinematics compiled in, the rest
     operands) where a vmapped draw would hand them over as per-arm operands. A plant with other
-    kinematics is refused where it is concrete; a traced one cannot be checked."""
-    _check_fixed(plant, sc.robot)
-    plant = plant._replace(**{k: getattr(sc.robot, k) for k in FIXED})
+    kinematics is refused where it is concrete (a Drawn's family always is); a traced one cannot
+    be checked."""
+    if isinstance(plant, mj.draws.Drawn):
+        _check_fixed(plant.family.base, sc.robot)
+        plant = mj.draws.Drawn(_fixed(plant.params, sc.robot), plant.z, plant.family)
+    else:
+        _check_fixed(plant, sc.robot)
+        plant = _fixed(plant, sc.robot)
     opts = sc.options._replace(sign="exact") if exact_sign else sc.options._replace(sign="tanh", phi=phi)
     q0 = sc.reference(jnp.asarray(0.0, plant.mass.dtype))[0] if sc.q0 is None else sc.q0
     tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts, q0=q0, backend=sc.backend)
     ise, effort, tv, ws = cost_terms(tr, plant, sc)
     cost = jnp.where(tr.diverged, DIVERGED_COST, ise + effort + tv + ws)
     return cost, tr.diverged, tr
+
+
+def _fixed(plant, robot):
+    return plant._replace(**{k: getattr(robot, k) for k in FIXED})
 
 
 def _check_fixed(plant, robot):
