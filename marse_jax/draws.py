@@ -50,6 +50,7 @@ class Family:
     def __init__(self, make, k: int, probe=None):
         self.make, self.k = make, int(k)
         ev = lambda z: jax.tree.map(lambda x: np.asarray(x, np.float64), make(np.asarray(z, np.float64)))
+        tol = 64 * np.finfo(np.asarray(make(np.zeros(self.k)).mass).dtype).eps  # make's own rounding (float32 parameters: 8e-6)
         P0 = ev(np.zeros(self.k))
         A0 = inertial(P0)
         self.coef = [{n: inertial(ev(e))[n] - A0[n] for n in A0} for e in np.eye(self.k)]
@@ -65,7 +66,7 @@ class Family:
             got, want = inertial(P), self.affine(z)
             for n in got:
                 scale = max(np.max(np.abs(got[n])), 1e-300)
-                if np.max(np.abs(got[n] - want[n])) > 1e-9 * scale:
+                if np.max(np.abs(got[n] - want[n])) > tol * scale:
                     raise ValueError(f"Family: make(z) is not affine in z (its {n!r} at z = {z.tolist()} is off the "
                                      "line through z = 0 and the unit vectors)")
         blob = b"".join(np.ascontiguousarray(v).tobytes() for d in [A0, *self.coef] for v in d.values())
