@@ -52,7 +52,7 @@ def case(kernel, form, dtype, batch):
         params = lambda s: mj.scale_params(robot, s, s)
     elif form == "drawn":  # a draws.Family's draw (tuning.loss.draw's): the family compiled in, z = (body mass, friction scale) per arm
         base = jax.tree.map(lambda x: jnp.asarray(x, dtype), mj.etsmarse_params())
-        fam = mj.draws.Family(lambda z: mj.scale_params(mj.add_human_arm(base, z[0]), 1.0, z[1]), 2)
+        fam = mj.draws.Family(lambda z: mj.scale_params(mj.add_human_arm(base, z[0]), 1.0, z[1]), 2, scale=(75.0, 1.0))
         params = lambda s: fam(jnp.stack([75.0 * s, s]))
     else:
         drawn = jax.vmap(lambda s: mj.scale_params(robot, s, s))(scale)

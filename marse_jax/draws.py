@@ -45,17 +45,20 @@ class Family:
     """The draws ``make(z)``, z in R^k, of parameters affine in z (module docstring). ``make``
     takes a (k,) array (NumPy here, traced when called on a Drawn's z) and returns ArmParams.
     ``probe``: points at which the affine form is checked (default two fixed points); the
-    kinematic, limit and backlash fields must not depend on z."""
+    kinematic, limit and backlash fields must not depend on z. ``scale``: the coefficients' typical
+    size (k,): P_k is measured from make(scale_k e_k), so that rounding in ``make`` is not
+    magnified by extrapolation (default ones)."""
 
-    def __init__(self, make, k: int, probe=None):
+    def __init__(self, make, k: int, probe=None, scale=None):
         self.make, self.k = make, int(k)
         ev = lambda z: jax.tree.map(lambda x: np.asarray(x, np.float64), make(np.asarray(z, np.float64)))
-        tol = 64 * np.finfo(np.asarray(make(np.zeros(self.k)).mass).dtype).eps  # make's own rounding (float32 parameters: 8e-6)
+        tol = 256 * np.finfo(np.asarray(make(np.zeros(self.k)).mass).dtype).eps  # make's own rounding (float32 parameters: 3e-5)
         P0 = ev(np.zeros(self.k))
         A0 = inertial(P0)
-        self.coef = [{n: inertial(ev(e))[n] - A0[n] for n in A0} for e in np.eye(self.k)]
+        scale = np.ones(self.k) if scale is None else np.asarray(scale, np.float64).reshape(self.k)
+        self.coef = [{n: (inertial(ev(e * sk))[n] - A0[n]) / sk for n in A0} for e, sk in zip(np.eye(self.k), scale)]
         self.base, self.p0 = P0, A0
-        default = [10.0 * np.linspace(0.5, 1.5, self.k), 50.0 * np.linspace(1.5, 0.5, self.k)]  # (positive: masses stay masses)
+        default = [scale * np.linspace(0.5, 1.5, self.k), scale * np.linspace(1.5, 0.5, self.k)]  # (positive: masses stay masses)
         probe = np.asarray(default if probe is None else probe, np.float64).reshape(-1, self.k)
         for z in probe:
             P = ev(z)

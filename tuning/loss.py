@@ -117,7 +117,9 @@ def from_theta(theta, base: Gains) -> Gains:
 def family(sc: Scenario):
     """The scenario's plant draws as a marse_jax.draws.Family of z = (body mass, friction scale):
     ``scale_params(add_human_arm(sc.robot, z[0]), 1, z[1])``."""
-    return mj.draws.Family(lambda z: mj.scale_params(mj.add_human_arm(sc.robot, z[0]), 1.0, z[1]), 2)
+    mid = lambda r: 0.5 * (r[0] + r[1])
+    return mj.draws.Family(lambda z: mj.scale_params(mj.add_human_arm(sc.robot, z[0]), 1.0, z[1]), 2,
+                           scale=(mid(sc.body_mass), mid(sc.friction_scale)))
 
 
 def draw(key, n: int, sc: Scenario):
