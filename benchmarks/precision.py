@@ -55,7 +55,8 @@ def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0,
         each = jax.jit(jax.vmap(jax.grad(one), in_axes=(None, 0, 0)))  # every rollout's own gradient
         runs = [(dt, plants)]
         if dt == "float64" and perturb:  # the float64 gradient's own sensitivity: masses scaled by 1 + perturb
-            runs.append(("perturbed", plants._replace(mass=plants.mass * (1 + perturb))))
+            pp = mj.draws.params_of(plants)  # (an ArmParams: the native loop)
+            runs.append(("perturbed", pp._replace(mass=pp.mass * (1 + perturb))))
         for name, p in runs:
             (loss, (costs, _)), grad = vg(theta, p, keys)
             res[name] = (float(loss), np.asarray(costs, np.float64), {k: np.asarray(v, np.float64) for k, v in grad.items()})
