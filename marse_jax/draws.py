@@ -50,6 +50,10 @@ class Family:
     magnified by extrapolation (default ones)."""
 
     def __init__(self, make, k: int, probe=None, scale=None):
+        with jax.ensure_compile_time_eval():  # (built inside a jit too: make's values are constants, not tracers)
+            self._build(make, k, probe, scale)
+
+    def _build(self, make, k, probe, scale):
         self.make, self.k = make, int(k)
         ev = lambda z: jax.tree.map(lambda x: np.asarray(x, np.float64), make(np.asarray(z, np.float64)))
         tol = 256 * np.finfo(np.asarray(make(np.zeros(self.k)).mass).dtype).eps  # make's own rounding (float32 parameters: 3e-5)
