@@ -34,8 +34,8 @@ Parameters: when every field the step reads is concrete (closed over), they are 
 the kernel as constants (the form ``benchmarks/suite.py`` times); a :class:`marse_jax.draws.Drawn`
 (what ``tuning.loss.draw`` hands over) has its family compiled in and only its k coefficients z
 (body mass, friction scale) as operands -- the links no draw changes are constants, the others a
-few multiply-adds (step 89 kB of Triton IR, adjoint 128 kB, against the constant form's 85 / 127
-and the next form's 156 / 227); when only the kinematic fields (KINEMATIC) of an ArmParams are
+few multiply-adds (configs/gpu.toml's value_and_grad, ``benchmarks/triton_ir.py``: step 78 kB
+of Triton IR, adjoint 134 kB, against 152 / 238 in the next form); when only the kinematic fields (KINEMATIC) of an ArmParams are
 concrete -- draws made inside the vmapped function -- those are compiled in and masses, inertias
 and friction go to the kernel as 15 more (..., 7) operands; when a kinematic one is traced too
 (``vmap`` over stacked draws, a gradient in them) all 22 do. Operand parameters get their cotangents from the adjoint kernel too (these
