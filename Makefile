@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: main test test-slow bench paper demo
+.PHONY: main test test-slow bench paper demo tune10
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,11 @@ test-slow: $(VENV)/.installed
 
 demo: $(VENV)/.installed
 	$(VENV)/bin/marse-demo --out results/demo
+
+# configs/gpu.toml's 10 s horizon on a CPU: truncated backpropagation (1 s windows) against the whole gradient
+tune10: $(VENV)/.installed
+	$(VENV)/bin/marse-tune --config configs/cpu10.toml --out results/tune10/window1.toml --no-baseline
+	$(VENV)/bin/marse-tune --config configs/cpu10.toml --grad-window 0 --out results/tune10/whole.toml --no-baseline
 
 paper: $(VENV)/.installed
 	$(VENV)/bin/marse-reproduce --out results/paper

@@ -64,6 +64,7 @@ class LoopConfig(NamedTuple):
     checkpoint_every: int = 0  # > 0: rematerialise blocks of this many steps in reverse mode
     integrator: str = "rk4"  # sampled mode's plant integrator: "rk4" or "euler" (semi-implicit)
     unroll: int = 1  # steps per iteration of the compiled loop over steps (lax.scan's unroll; same results)
+    grad_window: int = 0  # > 0: truncated backpropagation -- the state's derivative is cut every this many steps
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -76,6 +77,8 @@ class LoopConfig(NamedTuple):
             raise ValueError(f"unroll = {self.unroll}; need >= 1 (steps per loop iteration)")
         if self.disturbance_sigma < 0:
             raise ValueError(f"disturbance_sigma = {self.disturbance_sigma}; must be >= 0")
+        if int(self.grad_window) < 0:
+            raise ValueError(f"grad_window = {self.grad_window}; need >= 0 (0: no truncation)")
         return self
 
 
@@ -248,7 +251,15 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     rest = n - head
     B = int(cfg.checkpoint_every)
     B = -(-B // unit) * unit if B > 0 and rest > B else 0
-    n_run = head + (-(-rest // B) * B if B else -(-rest // unit) * unit)
+    # Truncated backpropagation (cfg.grad_window = W > 0): the steps run in windows of W (rounded
+    # up to whole checkpoint or GL blocks) and the carried state -- plant, encoder, controller and
+    # its GL history -- enters every window after the first with its derivative cut
+    # (stop_gradient): the gradient is then the sum over windows of each window's cost's gradient
+    # with the window's initial state held, which does not grow with the horizon as the full
+    # pathwise gradient of a long closed loop does (README, Tuning). The values are unchanged.
+    W = int(cfg.grad_window)
+    W = -(-W // max(B, unit)) * max(B, unit) if 0 < W < rest else 0
+    n_run = head + (-(-rest // W) * W if W else -(-rest // B) * B if B else -(-rest // unit) * unit)
     noise = _noise_table(key, n_run, cfg, dt)
 
     def body(carry, k, blockvals=()):
@@ -298,19 +309,31 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         inner, o = jax.lax.scan(lambda c_, k: body(c_, k, blockvals), inner, jnp.arange(head))
         parts.append(o)
         carry = flush(inner, blockvals) if head == b - 1 else (inner, blockvals)
-    if B:
-        # Gradient checkpointing: an outer scan over blocks of B steps stores only the carry at each
-        # block boundary; the inner scan over a block is recomputed in the backward pass.
-        nb = (n_run - head) // B
 
-        @functools.partial(jax.checkpoint, prevent_cse=False)
-        def block(c, kb):
-            return run(c, kb)
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def block(c, kb):
+        return run(c, kb)
 
-        carry, o = jax.lax.scan(block, carry, head + jnp.arange(nb * B).reshape(nb, B))
-        parts.append(tuple(x.reshape((nb * B,) + x.shape[2:]) for x in o))
+    def segment(c, ks):
+        """The steps ``ks``: with B, an outer scan over blocks of B steps that stores only the carry
+        at each block boundary (gradient checkpointing: a block's inner scan is recomputed in the
+        backward pass)."""
+        if not B:
+            return run(c, ks)
+        c, o = jax.lax.scan(block, c, ks.reshape(-1, B))
+        return c, tuple(x.reshape((-1,) + x.shape[2:]) for x in o)
+
+    if W:
+        def window(c, x):
+            i, ks = x
+            c = jax.tree.map(lambda a: jnp.where(i > 0, jax.lax.stop_gradient(a), a), c)
+            return segment(c, ks)
+
+        nw = (n_run - head) // W
+        carry, o = jax.lax.scan(window, carry, (jnp.arange(nw), head + jnp.arange(nw * W).reshape(nw, W)))
+        parts.append(tuple(x.reshape((nw * W,) + x.shape[2:]) for x in o))
     elif n_run > head:
-        carry, o = run(carry, head + jnp.arange(n_run - head))
+        carry, o = segment(carry, head + jnp.arange(n_run - head))
         parts.append(o)
     outs = tuple(jnp.concatenate(xs)[:n] if len(xs) > 1 else xs[0][:n] for xs in zip(*parts))
     (_, _, _, _, div, t_div, j_div) = carry[0] if b else carry

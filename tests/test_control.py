@@ -288,3 +288,37 @@ def test_unrolled_loop_equals_rolled():
     np.testing.assert_allclose(c.u, a.u, rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="unroll"):
         R.LoopConfig(unroll=0).validate()
+
+
+def test_gradient_window_is_the_sum_of_the_windows_gradients_from_held_states():
+    """LoopConfig.grad_window (truncated backpropagation) against its definition, with a memoryless
+    controller (classical SMC: the plant state is the loop's only state): the gradient of a cost
+    summed over two windows equals the first window's rollout's gradient plus that of a second
+    rollout started at the first's final state (concrete: held), on the reference shifted by one
+    window. The values are those of the whole rollout; the whole gradient differs."""
+    p = mj.ideal(mj.etsmarse_params())
+    plant = mj.scale_params(p, 1.3, 1.0)  # a heavier plant than the model: the errors persist
+    g = C.make_gains(kp=0.0, ki=0.0, kd=0.0, mu=0.5, alpha=0.0, lam=8.0, ks=2.0)
+    opts = C.ControlOptions(sign="tanh", phi=0.05)
+    ref = RF.hand_to_mouth()
+    W, h = 40, 1e-3
+    cfg = lambda w: R.LoopConfig(mode="sampled", h=h, substeps=1, integrator="euler", grad_window=w)
+    run = lambda g, w, T=2 * W * h, r=ref, q0=None, v0=None: R.rollout(plant, p, C.SMC, g, r, T, None, cfg=cfg(w), options=opts,
+                                                                      q0=ref(0.0)[0] if q0 is None else q0, qd0=v0)
+    J = lambda tr: jnp.sum(tr.e**2)
+    whole, cut = run(g, 0), run(g, W)
+    np.testing.assert_array_equal(cut.q, whole.q)
+    first = run(g, 0, T=W * h)
+    shifted = lambda t: ref(t + W * h)
+    q_w, v_w = whole.q[W], whole.qd[W]
+    second = lambda g: run(g, 0, T=W * h, r=shifted, q0=q_w, v0=v_w)
+    np.testing.assert_allclose(second(g).q, whole.q[W:], rtol=0, atol=1e-12)
+    want = jax.tree.map(jnp.add, jax.grad(lambda g: J(run(g, 0, T=W * h)))(g), jax.grad(lambda g: J(second(g)))(g))
+    got = jax.grad(lambda g: J(run(g, W)))(g)
+    full = jax.grad(lambda g: J(run(g, 0)))(g)
+    for f in ("lam", "ks"):
+        np.testing.assert_allclose(getattr(got, f), getattr(want, f), rtol=1e-9, atol=1e-12, err_msg=f"d/d{f}")
+        assert np.max(np.abs(getattr(full, f) - getattr(want, f))) > 1e-3 * np.max(np.abs(getattr(want, f))), f
+    assert first.q.shape == (W, 7)
+    with pytest.raises(ValueError, match="grad_window"):
+        R.LoopConfig(grad_window=-1).validate()

@@ -60,6 +60,8 @@ def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_te
         ("[scenario]\ngl_block = 2.5\n", "scenario.gl_block"),
         ("[scenario]\nunroll = 0\n", "scenario.unroll"),
         ("[scenario]\ndtype = \"float16\"\n", "scenario.dtype"),
+        ("[train]\ngrad_window_s = -1.0\n", "train.grad_window_s"),
+        ("[train]\ngrad_window_s = 0.0001\n", "train.grad_window_s"),  # under one control period
     ],
 )
 def test_bad_tuning_config_names_the_key(cfg_text, key):
@@ -68,7 +70,7 @@ def test_bad_tuning_config_names_the_key(cfg_text, key):
 
 
 def test_shipped_configs_are_valid():
-    for name in ("default.toml", "gpu.toml"):
+    for name in ("default.toml", "gpu.toml", "cpu10.toml"):
         C.validate_tuning(C.load_toml(os.path.join(ROOT, "configs", name)))
     for name in ("paper.toml", "tune_init.toml"):
         ctrl, table = C.load_gain_file(os.path.join(ROOT, "configs", name))
@@ -103,6 +105,8 @@ def test_scenario_keys_reach_the_rollout():
     assert sc.robot.mass.dtype == sc.nominal.mass.dtype == "float32"
     assert L.draw(jax.random.PRNGKey(0), 2, sc)[0].mass.dtype == "float32"
     assert L.make_scenario(cfg, mode="continuous", dtype="float64").robot.mass.dtype == "float64"  # the held-out evaluation
+    assert L.make_scenario(C.validate_tuning({"train": {"grad_window_s": 0.5}})).loop.grad_window == 500  # steps at 1 kHz
+    assert L.make_scenario(C.validate_tuning({})).loop.grad_window == 0
 
 
 def test_a_plant_with_other_kinematics_is_refused():

@@ -38,7 +38,7 @@ DEFAULTS = {
     "train": {
         "init": "configs/tune_init.toml", "steps": 40, "seeds": 4, "eval_seeds": 16, "learning_rate": 0.05,
         "clip_norm": 1.0, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
-        "tune": list(GAIN_KEYS), "checkpoint_every": 0, "seed": 0,
+        "tune": list(GAIN_KEYS), "checkpoint_every": 0, "seed": 0, "grad_window_s": 0.0,
     },
 }
 
@@ -129,6 +129,10 @@ def validate_tuning(cfg: dict) -> dict:
     t["phi_end"] = _number("train.phi_end", t["phi_end"], lo=0.0, lo_open=True)
     t["checkpoint_every"] = _number("train.checkpoint_every", t["checkpoint_every"], lo=0, integer=True)
     t["seed"] = _number("train.seed", t["seed"], lo=0, integer=True)
+    t["grad_window_s"] = _number("train.grad_window_s", t["grad_window_s"], lo=0.0)
+    if 0 < t["grad_window_s"] * s["control_rate"] < 1:
+        _fail("train.grad_window_s", f"{t['grad_window_s']} s is shorter than one control period",
+              f"use 0 (no truncation) or at least {1 / s['control_rate']} s")
     if not isinstance(t["per_joint"], bool):
         _fail("train.per_joint", f"expected true or false, got {t['per_joint']!r}", "write true or false")
     if not (isinstance(t["tune"], list) and t["tune"] and all(k in GAIN_KEYS for k in t["tune"])):

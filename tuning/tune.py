@@ -1,11 +1,12 @@
 """`marse-tune`: gradient-based gain tuning of the closed loop (the README's main job).
 
     marse-tune [--config configs/default.toml] [--out configs/tuned/default.toml] [--steps N]
-               [--seeds N] [--duration S] [--dtype float32] [--resume]
+               [--seeds N] [--duration S] [--dtype float32] [--grad-window S] [--resume]
 
 Adam (optax, with global-norm clipping and a cosine schedule) on log-gains; the gradient of the
 batch loss (tuning/loss.py) by reverse mode through the rollout's scan, with block
-rematerialisation. The boundary layer tanh(s/phi) is annealed from phi_start to phi_end; the
+rematerialisation, truncated to windows of train.grad_window_s if > 0 (the whole pathwise gradient
+of a long closed loop explodes: README, Tuning). The boundary layer tanh(s/phi) is annealed from phi_start to phi_end; the
 final gains are evaluated with the exact sign. A step whose loss or gradient is not finite, or in
 which a training rollout diverged, is rejected (not applied) and the learning rate for later steps
 is halved. Progress is printed every step; the optimiser state is checkpointed to OUT.ckpt.npz so
@@ -32,6 +33,8 @@ def _parse(argv):
     ap.add_argument("--seeds", type=int, help="override train.seeds")
     ap.add_argument("--duration", type=float, help="override scenario.duration (s)")
     ap.add_argument("--dtype", choices=["float64", "float32"], help="override scenario.dtype (training rollouts; evaluation is float64)")
+    ap.add_argument("--grad-window", type=float, metavar="S",
+                    help="override train.grad_window_s (truncated backpropagation: windows of S s; 0: the whole gradient)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt.npz")
     ap.add_argument("--no-report", action="store_true", help="skip the held-out evaluation (tests)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the CMA-ES baseline at equal rollout budget")
@@ -43,7 +46,7 @@ def load_config(args):
 
     cfg = load_toml(args.config)
     for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration),
-                          ("scenario", "dtype", args.dtype)):
+                          ("scenario", "dtype", args.dtype), ("train", "grad_window_s", args.grad_window)):
         if val is not None:
             cfg.setdefault(sec, {})[key] = val
     cfg = validate_tuning(cfg)
