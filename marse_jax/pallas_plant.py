@@ -23,12 +23,10 @@ kernel would stack its residuals; each acceleration's adjoint by the implicit fu
 :func:`_acceleration_rev`, instead of the transposed mass matrix and Cholesky factorisation; only
 the cotangents of inputs that carry a derivative, by symbolic zeros) -- or, with ``ADJOINT = "xla"``,
 the VJP of the XLA form (on a GPU hundreds of XLA kernels per step). Both give the gradients of
-:mod:`marse_jax.plant` (tested against finite differences). The step's adjoint kernel, lowered for
-CUDA in float64 as configs/gpu.toml's tuning gradient has it (kinematics compiled in, the
-twists' exact zeros dropped), is 238 kB of Triton IR against the forward kernel's 152 kB
-(570 kB when it transposed the whole code and gave every parameter's cotangent; 326 kB before
-the kinematics were compiled in, when that value_and_grad did not compile within 300 s on an
-H100: README, Tuning; the present form's compile time is not measured).
+:mod:`marse_jax.plant` (tested against finite differences). Compile time on an H100 grows much
+faster than the kernel (``benchmarks/kernel_compile.py``, results/bench/kernel_compile_h100.json):
+the step's adjoint with masses, inertias and friction as 15 operand rows (238 kB of Triton IR)
+166 s in float64, with a draws.Family compiled in (134 kB) 24 s.
 
 Parameters: when every field the step reads is concrete (closed over), they are compiled into
 the kernel as constants (the form ``benchmarks/suite.py`` times); a :class:`marse_jax.draws.Drawn`
