@@ -298,7 +298,9 @@ def report_markdown(cfg, hist, evals, timing, args, baseline=None):
                   f"Its population cost went {baseline['history'][0]['mean_cost']:.4g} -> {baseline['history'][-1]['mean_cost']:.4g} "
                   f"over {len(baseline['history'])} generations."]
     lines += ["", "The sampled mode is the scenario's (controller at "
-              f"{cfg['scenario']['control_rate']:g} Hz, torque saturated and held, backlash, RK4 plant); the continuous mode "
+              f"{cfg['scenario']['control_rate']:g} Hz, torque saturated and held, backlash, the plant by "
+              f"{'RK4' if cfg['scenario']['integrator'] == 'rk4' else 'semi-implicit Euler'} x {cfg['scenario']['substeps']} per period); "
+              "the continuous mode (RK4) "
               "drops saturation and backlash, which it cannot represent.", ""]
     return "\n".join(lines) + "\n"
 
