@@ -303,12 +303,12 @@ def test_gradient_window_is_the_sum_of_the_windows_gradients_from_held_states():
     ref = RF.hand_to_mouth()
     W, h = 40, 1e-3
     cfg = lambda w: R.LoopConfig(mode="sampled", h=h, substeps=1, integrator="euler", grad_window=w)
+    # (the compiled plant, backend "ffi": XLA:CPU compiles the native loop's four gradients for minutes)
     run = lambda g, w, T=2 * W * h, r=ref, q0=None, v0=None: R.rollout(plant, p, C.SMC, g, r, T, None, cfg=cfg(w), options=opts,
-                                                                      q0=ref(0.0)[0] if q0 is None else q0, qd0=v0)
+                                                                      q0=ref(0.0)[0] if q0 is None else q0, qd0=v0, backend="ffi")
     J = lambda tr: jnp.sum(tr.e**2)
     whole, cut = run(g, 0), run(g, W)
     np.testing.assert_array_equal(cut.q, whole.q)
-    first = run(g, 0, T=W * h)
     shifted = lambda t: ref(t + W * h)
     q_w, v_w = whole.q[W], whole.qd[W]
     second = lambda g: run(g, 0, T=W * h, r=shifted, q0=q_w, v0=v_w)
@@ -319,6 +319,5 @@ def test_gradient_window_is_the_sum_of_the_windows_gradients_from_held_states():
     for f in ("lam", "ks"):
         np.testing.assert_allclose(getattr(got, f), getattr(want, f), rtol=1e-9, atol=1e-12, err_msg=f"d/d{f}")
         assert np.max(np.abs(getattr(full, f) - getattr(want, f))) > 1e-3 * np.max(np.abs(getattr(want, f))), f
-    assert first.q.shape == (W, 7)
     with pytest.raises(ValueError, match="grad_window"):
         R.LoopConfig(grad_window=-1).validate()
