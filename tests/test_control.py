@@ -249,7 +249,10 @@ def test_gl_blocks_rollout_equals_per_step_sums(mode):
     def run(b, ck, frac, grad):
         cfg = R.LoopConfig(mode=mode, h=1e-3, substeps=2, disturbance_sigma=0.5, checkpoint_every=ck)
         opts = C.ControlOptions(memory_s=0.1, gl_block=b, fractional=frac, share_mu=False, sign="tanh")
-        f = lambda g: R.rollout(p, p, C.NCFPIDSMC, g, ref, 0.301, key, cfg=cfg, options=opts)
+        # (the sampled mode on the compiled plant: what is tested is the controller's GL form, and
+        # XLA:CPU compiles the native loop's gradient for a minute)
+        f = lambda g: R.rollout(p, p, C.NCFPIDSMC, g, ref, 0.301, key, cfg=cfg, options=opts,
+                                backend="ffi" if mode == "sampled" else "native")
         tr = jax.jit(f)(g)
         # (gradients in the sampled mode only: the continuous mode's reverse pass compiles for minutes)
         return tr, (jax.jit(jax.grad(lambda g: jnp.mean(f(g).e ** 2)))(g) if grad else None)
