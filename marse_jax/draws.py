@@ -9,8 +9,8 @@ its scale; so the whole draw is
 
     (m, h, I_o, F_v, F_c)(z) = P_0 + sum_k z_k P_k                                       (affine)
 
-with the P_k concrete. :class:`Family` finds P_0 and the P_k by evaluating ``make`` at 0 and the
-unit vectors, and checks the form at other points (``make`` not affine: refused). ``family(z)``
+with the P_k concrete. :class:`Family` finds P_0 and the P_k by evaluating ``make`` at 0 and
+along each coordinate (at the draws' scale), and checks the form at other points (``make`` not affine: refused). ``family(z)``
 is a :class:`Drawn`: the parameters ``make(z)`` (the same arithmetic as before, for every XLA
 path) with ``z`` and the family beside them. :func:`marse_jax.pallas_plant.step` given a Drawn
 compiles P_0 and the P_k into the kernel and takes only z per arm: the links no draw changes
@@ -55,9 +55,11 @@ class Family:
 
     def _build(self, make, k, probe, scale):
         self.make, self.k = make, int(k)
-        ev = lambda z: jax.tree.map(lambda x: np.asarray(x, np.float64), make(np.asarray(z, np.float64)))
-        tol = 256 * np.finfo(np.asarray(make(np.zeros(self.k)).mass).dtype).eps  # make's own rounding (float32 parameters: 3e-5)
-        P0 = ev(np.zeros(self.k))
+        wide = lambda P: jax.tree.map(lambda x: np.asarray(x, np.float64), P)
+        ev = lambda z: wide(make(np.asarray(z, np.float64)))
+        raw = make(np.zeros(self.k))
+        tol = 256 * np.finfo(np.asarray(raw.mass).dtype).eps  # make's own rounding (float32 parameters: 3e-5)
+        P0 = wide(raw)
         A0 = inertial(P0)
         scale = np.ones(self.k) if scale is None else np.asarray(scale, np.float64).reshape(self.k)
         self.coef = [{n: (inertial(ev(e * sk))[n] - A0[n]) / sk for n in A0} for e, sk in zip(np.eye(self.k), scale)]
@@ -72,10 +74,10 @@ class Family:
                                      f"only {VARYING}")
             got, want = inertial(P), self.affine(z)
             for n in got:
-                scale = max(np.max(np.abs(got[n])), 1e-300)
-                if np.max(np.abs(got[n] - want[n])) > tol * scale:
+                size = max(np.max(np.abs(got[n])), 1e-300)
+                if np.max(np.abs(got[n] - want[n])) > tol * size:
                     raise ValueError(f"Family: make(z) is not affine in z (its {n!r} at z = {z.tolist()} is off the "
-                                     "line through z = 0 and the unit vectors)")
+                                     "affine form measured at z = 0 and along each coordinate)")
         blob = b"".join(np.ascontiguousarray(v).tobytes() for d in [A0, *self.coef] for v in d.values())
         blob += b"".join(np.ascontiguousarray(getattr(P0, f)).tobytes() for f in ArmParams._fields if f not in VARYING)
         self.key = (self.k, blob)
