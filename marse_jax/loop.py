@@ -65,6 +65,7 @@ class LoopConfig(NamedTuple):
     integrator: str = "rk4"  # sampled mode's plant integrator: "rk4" or "euler" (semi-implicit)
     unroll: int = 1  # steps per iteration of the compiled loop over steps (lax.scan's unroll; same results)
     grad_window: int = 0  # > 0: truncated backpropagation -- the state's derivative is cut every this many steps
+    parallel_windows: bool = False  # with grad_window: run the windows side by side (same values and gradient)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -238,7 +239,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     consts = pick(st, "const")
     split = lambda s: pick(s, "dyn")
 
-    def merge(dyn, blockvals=()):
+    def merge(dyn, blockvals=(), consts=consts):
         its = {"const": iter(consts), "dyn": iter(dyn), "block": iter(blockvals)}
         return jax.tree.unflatten(treedef, [next(its[c]) for c in kind])
 
@@ -262,46 +263,67 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     n_run = head + (-(-rest // W) * W if W else -(-rest // B) * B if B else -(-rest // unit) * unit)
     noise = _noise_table(key, n_run, cfg, dt)
 
-    def body(carry, k, blockvals=()):
-        q, v, y, dyn, div, t_div, j_div = carry
-        st = merge(dyn, blockvals)
-        (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale, backend)
-        bad, joint = _bad(q1, v1, cfg)
-        new_div = bad & ~div
-        t_now = out[0]
-        t_div = jnp.where(new_div, t_now, t_div)
-        j_div = jnp.where(new_div, joint, j_div)
-        div = div | bad
-        keep = lambda new, old: jax.tree.map(lambda x, x_old: jnp.where(div, x_old, x), new, old)
-        # Only the plant state is frozen. The controller state is not: it stays finite (it is
-        # updated from the last finite state), and a select over it would touch every leaf every
-        # step and, under vmap, give the batch axis to whatever it selects.
-        q1, v1, y1 = keep((q1, v1, y1), (q, v, y))
-        # Once diverged, report the frozen last finite state (no torque, no surface).
-        r = out[3]
-        frozen = (t_now, q, v, r, r - q, jnp.zeros_like(q), jnp.zeros_like(q))
-        out = keep(out, frozen)
-        return (q1, v1, y1, split(st1), div, t_div, j_div), out
+    def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, outputs=True):
+        """The loop's pieces (step body, flush, runs of steps) over these inputs: built once for
+        the rollout, and once more over stop_gradient'ed inputs for the forward pass of the
+        parallel windows (which only needs the states at the windows' starts)."""
 
-    def flush(carry, blockvals):
-        q, v, y, dyn, *flags = carry
-        st = controller.flush(merge(dyn, blockvals), gains, h, options)
-        return (q, v, y, split(st), *flags), pick(st, "block")
+        def body(carry, k, blockvals=()):
+            q, v, y, dyn, div, t_div, j_div = carry
+            st = merge(dyn, blockvals, consts)
+            (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale, backend)
+            bad, joint = _bad(q1, v1, cfg)
+            new_div = bad & ~div
+            t_now = out[0]
+            t_div = jnp.where(new_div, t_now, t_div)
+            j_div = jnp.where(new_div, joint, j_div)
+            div = div | bad
+            keep = lambda new, old: jax.tree.map(lambda x, x_old: jnp.where(div, x_old, x), new, old)
+            # Only the plant state is frozen. The controller state is not: it stays finite (it is
+            # updated from the last finite state), and a select over it would touch every leaf every
+            # step and, under vmap, give the batch axis to whatever it selects.
+            q1, v1, y1 = keep((q1, v1, y1), (q, v, y))
+            # Once diverged, report the frozen last finite state (no torque, no surface).
+            r = out[3]
+            frozen = (t_now, q, v, r, r - q, jnp.zeros_like(q), jnp.zeros_like(q))
+            out = keep(out, frozen) if outputs else None
+            return (q1, v1, y1, split(st1), div, t_div, j_div), out
 
-    def run(carry, ks):
-        """The steps ``ks`` (a multiple of b of them when b > 0), flushing after every b; with
-        blocks the carry is (loop carry, block-constant leaves)."""
-        if not b:
-            return jax.lax.scan(body, carry, ks, unroll=int(cfg.unroll))
+        def flush(carry, blockvals):
+            q, v, y, dyn, *flags = carry
+            st = controller.flush(merge(dyn, blockvals, consts), gains, h, options)
+            return (q, v, y, split(st), *flags), pick(st, "block")
 
-        def blk(c, kb):
-            inner, blockvals = c
-            inner, o = jax.lax.scan(lambda c_, k: body(c_, k, blockvals), inner, kb, unroll=int(cfg.unroll))
-            return flush(inner, blockvals), o
+        def run(carry, ks):
+            """The steps ``ks`` (a multiple of b of them when b > 0), flushing after every b; with
+            blocks the carry is (loop carry, block-constant leaves)."""
+            if not b:
+                return jax.lax.scan(body, carry, ks, unroll=int(cfg.unroll))
 
-        c, o = jax.lax.scan(blk, carry, ks.reshape(-1, b))
-        return c, tuple(x.reshape((-1,) + x.shape[2:]) for x in o)
+            def blk(c, kb):
+                inner, blockvals = c
+                inner, o = jax.lax.scan(lambda c_, k: body(c_, k, blockvals), inner, kb, unroll=int(cfg.unroll))
+                return flush(inner, blockvals), o
 
+            c, o = jax.lax.scan(blk, carry, ks.reshape(-1, b))
+            return c, _flat(o)
+
+        @functools.partial(jax.checkpoint, prevent_cse=False)
+        def block(c, kb):
+            return run(c, kb)
+
+        def segment(c, ks):
+            """The steps ``ks``: with B, an outer scan over blocks of B steps that stores only the carry
+            at each block boundary (gradient checkpointing: a block's inner scan is recomputed in the
+            backward pass)."""
+            if not B:
+                return run(c, ks)
+            c, o = jax.lax.scan(block, c, ks.reshape(-1, B))
+            return c, _flat(o)
+
+        return body, flush, run, segment
+
+    body, flush, run, segment = machinery(plant_params, nominal, gains, consts, noise, disturbance_scale)
     carry = (carry0, pick(st, "block")) if b else carry0
     parts = []
     if head:
@@ -310,20 +332,23 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         parts.append(o)
         carry = flush(inner, blockvals) if head == b - 1 else (inner, blockvals)
 
-    @functools.partial(jax.checkpoint, prevent_cse=False)
-    def block(c, kb):
-        return run(c, kb)
-
-    def segment(c, ks):
-        """The steps ``ks``: with B, an outer scan over blocks of B steps that stores only the carry
-        at each block boundary (gradient checkpointing: a block's inner scan is recomputed in the
-        backward pass)."""
-        if not B:
-            return run(c, ks)
-        c, o = jax.lax.scan(block, c, ks.reshape(-1, B))
-        return c, tuple(x.reshape((-1,) + x.shape[2:]) for x in o)
-
-    if W:
+    if W and cfg.parallel_windows:
+        # The windows side by side: one forward pass without derivatives gives every window's
+        # initial state, then all windows run (and are differentiated) at once as a batch -- the
+        # same values and the same truncated gradient as one window after the other, in ~W steps
+        # of sequential work for the differentiated part instead of n (a GPU at a small batch
+        # runs ten times the rollouts in about the time of one).
+        nw = (n_run - head) // W
+        ks = head + jnp.arange(nw * W).reshape(nw, W)
+        sg = jax.lax.stop_gradient
+        fwd = machinery(*sg((plant_params, nominal, gains, consts, noise, disturbance_scale)), outputs=False)[2]
+        _, starts = jax.lax.scan(lambda c, kw: (fwd(c, kw)[0], c), sg(carry), ks)
+        # the first window starts from the rollout's own initial state, derivative and all
+        starts = jax.tree.map(lambda a, s: jnp.concatenate([a[None], sg(s[1:])]), carry, starts)
+        ends, o = jax.vmap(segment)(starts, ks)
+        carry = jax.tree.map(lambda a: a[-1], ends)
+        parts.append(tuple(x.reshape((nw * W,) + x.shape[2:]) for x in o))
+    elif W:
         def window(c, x):
             i, ks = x
             c = jax.tree.map(lambda a: jnp.where(i > 0, jax.lax.stop_gradient(a), a), c)
@@ -331,7 +356,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
 
         nw = (n_run - head) // W
         carry, o = jax.lax.scan(window, carry, (jnp.arange(nw), head + jnp.arange(nw * W).reshape(nw, W)))
-        parts.append(tuple(x.reshape((nw * W,) + x.shape[2:]) for x in o))
+        parts.append(_flat(o))
     elif n_run > head:
         carry, o = segment(carry, head + jnp.arange(n_run - head))
         parts.append(o)
@@ -341,6 +366,11 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         div, t_div, j_div = _flags_until(outs, n, cfg, t_div, j_div, div)
     t, qs, vs, rs, es, us, ss = outs
     return Trajectory(t, qs, vs, rs, es, us, ss, div, t_div, j_div)
+
+
+def _flat(o):
+    """Outputs of a scan over blocks of steps, (blocks, steps, ...) -> (blocks * steps, ...)."""
+    return None if o is None else tuple(x.reshape((-1,) + x.shape[2:]) for x in o)
 
 
 def _in_dtype(reference, dt):

@@ -324,3 +324,41 @@ def test_gradient_window_is_the_sum_of_the_windows_gradients_from_held_states():
         assert np.max(np.abs(getattr(full, f) - getattr(want, f))) > 1e-3 * np.max(np.abs(getattr(want, f))), f
     with pytest.raises(ValueError, match="grad_window"):
         R.LoopConfig(grad_window=-1).validate()
+
+
+def test_parallel_windows_equal_the_windows_one_after_the_other():
+    """LoopConfig.parallel_windows (the windows run side by side from states of a forward pass
+    without derivatives) against the windows run in sequence: the same trajectory and the same
+    truncated gradient, for NCFPIDSMC (GL history, integral, blocks of the GL sums and of the
+    checkpoints, a disturbance, drawn plant), and the same divergence report at the paper's gains."""
+    p = mj.etsmarse_params()
+    plant = mj.scale_params(mj.add_human_arm(p, 90.0), 1.0, 1.3)
+    nominal = mj.add_human_arm(p, 75.0)
+    ref = RF.hand_to_mouth()
+    opts = C.ControlOptions(sign="tanh", phi=0.2, memory_s=0.05, gl_block=16)
+    cfg = lambda par: R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
+                                   checkpoint_every=32, grad_window=64, parallel_windows=par)
+    g0 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05))
+    run = lambda g, par, T=0.3: R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, T, jax.random.PRNGKey(3), cfg=cfg(par),
+                                          options=opts, q0=ref(0.0)[0], backend="ffi")
+
+    def J(g, par):
+        tr = run(g, par)
+        return jnp.sum(tr.e ** 2) + 1e-6 * jnp.sum(tr.u ** 2)
+
+    seq, par = run(g0, False), run(g0, True)
+    for f in ("q", "qd", "e", "u", "s"):
+        np.testing.assert_allclose(getattr(par, f), getattr(seq, f), rtol=0, atol=1e-12, err_msg=f)
+    assert not bool(seq.diverged)
+    gs, gp = jax.grad(J)(g0, False), jax.grad(J)(g0, True)
+    for f in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks"):
+        a, b = np.asarray(getattr(gp, f)), np.asarray(getattr(gs, f))
+        assert np.max(np.abs(b)) > 0, f
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.max(np.abs(b)), err_msg=f"d/d{f}")
+    # no torque limit: at 18x the gains the loop diverges in the second window (t = 0.073 s)
+    plant = mj.ideal(plant)
+    bad = jax.tree.map(lambda x: 18 * x, g0)._replace(mu=g0.mu, mu_s=g0.mu_s)
+    bad_s, bad_p = run(bad, False), run(bad, True)
+    assert bool(bad_s.diverged) and float(bad_s.diverged_time) > 0.064, float(bad_s.diverged_time)
+    assert float(bad_p.diverged_time) == float(bad_s.diverged_time) and int(bad_p.diverged_joint) == int(bad_s.diverged_joint)
+    np.testing.assert_array_equal(bad_p.q, bad_s.q)

@@ -39,6 +39,7 @@ DEFAULTS = {
         "init": "configs/tune_init.toml", "steps": 40, "seeds": 4, "eval_seeds": 16, "learning_rate": 0.05,
         "clip_norm": 1.0, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
         "tune": list(GAIN_KEYS), "checkpoint_every": 0, "seed": 0, "grad_window_s": 0.0,
+        "parallel_windows": False,
     },
 }
 
@@ -133,6 +134,8 @@ def validate_tuning(cfg: dict) -> dict:
     if 0 < t["grad_window_s"] * s["control_rate"] < 1:
         _fail("train.grad_window_s", f"{t['grad_window_s']} s is shorter than one control period",
               f"use 0 (no truncation) or at least {1 / s['control_rate']} s")
+    if not isinstance(t["parallel_windows"], bool):
+        _fail("train.parallel_windows", f"expected true or false, got {t['parallel_windows']!r}", "write true or false")
     if not isinstance(t["per_joint"], bool):
         _fail("train.per_joint", f"expected true or false, got {t['per_joint']!r}", "write true or false")
     if not (isinstance(t["tune"], list) and t["tune"] and all(k in GAIN_KEYS for k in t["tune"])):
