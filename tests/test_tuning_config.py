@@ -62,6 +62,7 @@ def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_te
         ("[scenario]\ndtype = \"float16\"\n", "scenario.dtype"),
         ("[train]\ngrad_window_s = -1.0\n", "train.grad_window_s"),
         ("[train]\ngrad_window_s = 0.0001\n", "train.grad_window_s"),  # under one control period
+        ("[train]\nparallel_windows = 1\n", "train.parallel_windows"),
     ],
 )
 def test_bad_tuning_config_names_the_key(cfg_text, key):
@@ -107,6 +108,8 @@ def test_scenario_keys_reach_the_rollout():
     assert L.make_scenario(cfg, mode="continuous", dtype="float64").robot.mass.dtype == "float64"  # the held-out evaluation
     assert L.make_scenario(C.validate_tuning({"train": {"grad_window_s": 0.5}})).loop.grad_window == 500  # steps at 1 kHz
     assert L.make_scenario(C.validate_tuning({})).loop.grad_window == 0
+    assert L.make_scenario(C.validate_tuning({"train": {"parallel_windows": True}})).loop.parallel_windows
+    assert not L.make_scenario(C.validate_tuning({})).loop.parallel_windows
 
 
 def test_a_plant_with_other_kinematics_is_refused():
