@@ -3,6 +3,6 @@
 # compile apart from run, compiled memory), float64 then float32.
 TAIL_DEFAULT=40; source benchmarks/gpu_common.sh
 export PYTHONUNBUFFERED=1
-t ${L1:-300} python benchmarks/profile_tune.py --duration 10 --variants forward forward_win vg vg_seq vg_noremat --json $OUT/profile_tune_gpu16_f64.json
+t ${L1:-300} python benchmarks/profile_tune.py --duration 10 --variants forward forward_win vg vg_seq vg_bgains vg_noremat --json $OUT/profile_tune_gpu16_f64.json
 t ${L2:-200} python benchmarks/profile_tune.py --duration 10 --dtype float32 --variants forward forward_win vg --json $OUT/profile_tune_gpu16_f32.json
 true

@@ -6,7 +6,7 @@
 
 Builds the scenario of ``tuning/tune.py`` for the config (with the overrides given) and, for each
 variant, compiles one function of theta on the same draws (compile time apart), runs it once to
-warm and once timed, and reads its compiled memory (``memory_analysis``: arguments, outputs,
+warm and ``--repeat`` times timed (the fastest counts), and reads its compiled memory (``memory_analysis``: arguments, outputs,
 temporaries). Variants (each the config's scenario with one change):
 
 * ``forward``     -- the batch loss without derivatives, the rollouts as one sequential loop
@@ -17,7 +17,10 @@ temporaries). Variants (each the config's scenario with one change):
 * ``vg_seq``      -- value_and_grad with the windows one after the other (parallel_windows false);
 * ``vg_par``      -- value_and_grad with the windows side by side (parallel_windows true);
 * ``vg_noremat``  -- value_and_grad without block rematerialisation (checkpoint_every 0);
-* ``vg_whole``    -- value_and_grad of the whole rollout (grad_window 0).
+* ``vg_whole``    -- value_and_grad of the whole rollout (grad_window 0);
+* ``vg_bgains``   -- ``vg`` with the gains handed to the vmapped rollouts as a batched argument
+                     (broadcast) instead of a shared constant: the gains' cotangent then sums per
+                     rollout in the backward loop and over the batch once, not at every step.
 
 Ratios are printed against ``forward`` (the first variant run). ``--trace V`` runs variant V once
 more under ``jax.profiler.trace`` and reads the trace back (``benchmarks/profile.py``'s
@@ -48,6 +51,7 @@ CHANGES = {
     "vg_par": ({"parallel_windows": True}, True),
     "vg_noremat": ({"checkpoint_every": 0}, True),
     "vg_whole": ({"grad_window_s": 0.0}, True),
+    "vg_bgains": ({}, True),
 }
 
 
@@ -60,6 +64,7 @@ def main(argv=None):
     ap.add_argument("--grad-window", type=float, metavar="S", help="override train.grad_window_s")
     ap.add_argument("--variants", nargs="+", default=["forward", "forward_win", "vg", "vg_seq"], choices=list(CHANGES))
     ap.add_argument("--trace", choices=list(CHANGES), help="profile this variant kernel by kernel")
+    ap.add_argument("--repeat", type=int, default=3, help="timed runs per variant (the fastest counts)")
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -96,8 +101,15 @@ def main(argv=None):
         sc = L.make_scenario(cfg)
         plants, keys, _ = L.draw(key, t["seeds"], sc)
 
-        def loss(th, plants=plants, keys=keys, sc=sc):
-            return L.batch_loss(th, base, plants, keys, phi, sc)
+        def loss(th, plants=plants, keys=keys, sc=sc, batched=name == "vg_bgains"):
+            if not batched:
+                return L.batch_loss(th, base, plants, keys, phi, sc)
+            from marse_jax.sharding import vmap_sharded
+
+            g = L.from_theta(th, base)
+            g = jax.tree.map(lambda x: jnp.broadcast_to(x, (t["seeds"],) + x.shape), g)
+            costs, div, _ = vmap_sharded(lambda c, g_, p, k: L.rollout_cost(g_, p, k, sc, c), g, plants, keys, consts=phi)
+            return L.aggregate(costs, sc.risk_fraction), (costs, jnp.sum(div))
 
         fn = jax.jit(jax.value_and_grad(loss, has_aux=True) if grad else loss)
         try:
@@ -105,9 +117,11 @@ def main(argv=None):
             comp = fn.lower(theta).compile()
             tc = time.perf_counter() - t0
             jax.block_until_ready(comp(theta))
-            t0 = time.perf_counter()
-            out = jax.block_until_ready(comp(theta))
-            run = time.perf_counter() - t0
+            run = float("inf")
+            for _ in range(args.repeat):  # the fastest of a few runs: others on the machine only add
+                t0 = time.perf_counter()
+                out = jax.block_until_ready(comp(theta))
+                run = min(run, time.perf_counter() - t0)
         except Exception as e:  # e.g. out of device memory: recorded, the other variants still run
             rows[name] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
             print(f"  {name:12s} failed: {rows[name]['error']}", flush=True)
@@ -115,12 +129,13 @@ def main(argv=None):
         mem = comp.memory_analysis()
         gb = lambda a: getattr(mem, a, 0) / 2**30 if mem is not None else float("nan")
         value = float(out[0][0] if grad else out[0])
-        rows[name] = {"compile_s": tc, "run_s": run, "loss": value, "temp_gib": gb("temp_size_in_bytes"),
+        gnorm = float(jnp.sqrt(sum(jnp.sum(x ** 2) for x in jax.tree.leaves(out[1])))) if grad else float("nan")
+        rows[name] = {"compile_s": tc, "run_s": run, "loss": value, "grad_norm": gnorm, "temp_gib": gb("temp_size_in_bytes"),
                       "argument_gib": gb("argument_size_in_bytes"), "output_gib": gb("output_size_in_bytes")}
         comps[name] = comp
         ref = rows.get(args.variants[0], {}).get("run_s", float("nan"))
         print(f"  {name:12s} compile {tc:6.1f} s  run {run:7.3f} s = {run / periods * 1e6:7.1f} us per period  "
-              f"({run / ref:5.2f}x {args.variants[0]})  temp {rows[name]['temp_gib']:.2f} GiB  loss {value:.6g}", flush=True)
+              f"({run / ref:5.2f}x {args.variants[0]})  temp {rows[name]['temp_gib']:.2f} GiB  loss {value:.6g}  |grad| {gnorm:.6g}", flush=True)
         if name != args.trace:
             del comps[name]
     out = {"device": dev.device_kind, "config": args.config, "dtype": cfg0["scenario"]["dtype"], "seeds": t["seeds"],
