@@ -17,6 +17,7 @@ temporaries). Variants (each the config's scenario with one change):
 * ``vg_seq``      -- value_and_grad with the windows one after the other (parallel_windows false);
 * ``vg_par``      -- value_and_grad with the windows side by side (parallel_windows true);
 * ``vg_noremat``  -- value_and_grad without block rematerialisation (checkpoint_every 0);
+* ``vg_par_noremat`` -- parallel windows and no rematerialisation;
 * ``vg_whole``    -- value_and_grad of the whole rollout (grad_window 0);
 * ``vg_bgains``   -- ``vg`` with the gains handed to the vmapped rollouts as a batched argument
                      (broadcast) instead of a shared constant: the gains' cotangent then sums per
@@ -49,6 +50,7 @@ CHANGES = {
     "vg": ({}, True),
     "vg_seq": ({"parallel_windows": False}, True),
     "vg_par": ({"parallel_windows": True}, True),
+    "vg_par_noremat": ({"parallel_windows": True, "checkpoint_every": 0}, True),
     "vg_noremat": ({"checkpoint_every": 0}, True),
     "vg_whole": ({"grad_window_s": 0.0}, True),
     "vg_bgains": ({}, True),
