@@ -5,5 +5,5 @@
 TAIL_DEFAULT=40; source benchmarks/gpu_common.sh
 export PYTHONUNBUFFERED=1
 t ${L1:-330} python benchmarks/profile_tune.py --duration 10 --dtype ${DT:-float64} --repeat 2 \
-  --variants ${VARIANTS:-forward vg vg_seq vg_bgains} --json $OUT/profile_tune_gpu16_${DT:-float64}.json
+  --variants ${VARIANTS:-forward vg vg_seq vg_bgains vg_noremat} --json $OUT/profile_tune_gpu16_${DT:-float64}.json
 true
