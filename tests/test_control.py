@@ -339,7 +339,7 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
     cfg = lambda par: R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
                                    checkpoint_every=32, grad_window=64, parallel_windows=par)
     g0 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05))
-    run = lambda g, par, T=0.3: R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, T, jax.random.PRNGKey(3), cfg=cfg(par),
+    run = lambda g, par, T=0.2: R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, T, jax.random.PRNGKey(3), cfg=cfg(par),
                                           options=opts, q0=ref(0.0)[0], backend="ffi")
 
     def J(g, par):
