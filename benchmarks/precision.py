@@ -24,12 +24,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from tuning.config import atomic_write  # noqa: E402
 
 
-def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0, per_draw=False, grad_window=0.0):
+def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0, per_draw=False, grad_window=0.0,
+            keep_backlash=False):
     """{'loss_rel', 'cost_rel_max', 'grad_rel', 'grad_cos', 'block_rel'} of float32 against float64;
     with ``perturb`` > 0 also 'grad_rel_perturbed': float64 against float64 with every plant mass
     scaled by 1 + perturb (how far the gradient moves under a change of rounding size).
     ``smooth_plant`` > 0: the plant's Coulomb sign as tanh(qd / smooth_plant) and no backlash play
-    (its non-smooth parts made smooth). ``grad_window`` > 0: truncated backpropagation in windows of
+    (its non-smooth parts made smooth; ``keep_backlash``: the play kept, only the sign smooth). ``grad_window`` > 0: truncated backpropagation in windows of
     that many seconds (train.grad_window_s). ``per_draw``: also each rollout's own gradient (norms, and
     its float32 / perturbed error) -- 'draw_norm_64', 'draw_norm_32', 'draw_rel', 'draw_rel_perturbed'."""
     import jax
@@ -46,7 +47,7 @@ def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0,
         cfg = C.validate_tuning({"scenario": {**scen, "duration": horizon, "dtype": dt}, "train": {"seeds": seeds, "grad_window_s": grad_window}})
         sc = L.make_scenario(cfg)
         if smooth_plant > 0:
-            sc = sc._replace(robot=sc.robot._replace(backlash=sc.robot.backlash * 0),
+            sc = sc._replace(robot=sc.robot._replace(backlash=sc.robot.backlash * (1 if keep_backlash else 0)),
                              loop=sc.loop._replace(friction_smooth=smooth_plant))
         base = mj.make_gains(dtype=jnp.dtype(dt), **table)
         theta = L.to_theta(base, cfg["train"]["tune"], cfg["train"]["per_joint"])
@@ -97,6 +98,7 @@ def main(argv=None):
     ap.add_argument("--perturb", type=float, default=1e-7, help="relative mass perturbation of the float64 sensitivity run (0: none)")
     ap.add_argument("--smooth-plant", type=float, default=0.0, help="> 0: tanh(qd / W) for the plant's Coulomb sign, no backlash")
     ap.add_argument("--grad-window", type=float, default=0.0, metavar="S", help="train.grad_window_s: gradient windows of S s (0: whole)")
+    ap.add_argument("--keep-backlash", action="store_true", help="with --smooth-plant: keep the backlash play")
     ap.add_argument("--per-draw", action="store_true", help="also every rollout's own gradient: norms and errors per draw")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -109,7 +111,7 @@ def main(argv=None):
     print(f"{'T [s]':>6} {'loss f64':>10} {'loss rel':>9} {'cost max':>9} {'grad rel':>9} {'cos':>10} {'f64 pert':>9}  worst block")
     rows = []
     for T in args.horizons:
-        r = compare(T, args.seeds, scen, perturb=args.perturb, smooth_plant=args.smooth_plant, per_draw=args.per_draw, grad_window=args.grad_window)
+        r = compare(T, args.seeds, scen, perturb=args.perturb, smooth_plant=args.smooth_plant, per_draw=args.per_draw, grad_window=args.grad_window, keep_backlash=args.keep_backlash)
         worst = max(r["block_rel"], key=r["block_rel"].get)
         print(f"{T:6.2f} {r['loss_64']:10.5g} {r['loss_rel']:9.2e} {r['cost_rel_max']:9.2e} {r['grad_rel']:9.2e} {r['grad_cos']:10.7f} "
               f"{r.get('grad_rel_perturbed', float('nan')):9.2e}  "
@@ -119,7 +121,7 @@ def main(argv=None):
             print(f"  per draw |grad| f64  {fmt(r['draw_norm_64'])}\n  per draw |grad| f32  {fmt(r['draw_norm_32'])}\n"
                   f"  per draw f32 rel     {fmt(r['draw_rel'])}"
                   + (f"\n  per draw f64 pert    {fmt(r['draw_rel_perturbed'])}" if "draw_rel_perturbed" in r else ""), flush=True)
-        rows.append({"horizon_s": T, "seeds": args.seeds, "smooth_plant": args.smooth_plant, "grad_window_s": args.grad_window, **scen, **r})
+        rows.append({"horizon_s": T, "seeds": args.seeds, "smooth_plant": args.smooth_plant, "keep_backlash": args.keep_backlash, "grad_window_s": args.grad_window, **scen, **r})
     if args.json:
         atomic_write(args.json, json.dumps({"device": f"{dev.device_kind} ({dev.platform})", "jax": jax.__version__, "rows": rows}, indent=1))
 

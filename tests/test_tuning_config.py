@@ -63,6 +63,8 @@ def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_te
         ("[train]\ngrad_window_s = -1.0\n", "train.grad_window_s"),
         ("[train]\ngrad_window_s = 0.0001\n", "train.grad_window_s"),  # under one control period
         ("[train]\nparallel_windows = 1\n", "train.parallel_windows"),
+        ("[train]\nfriction_smooth = -0.01\n", "train.friction_smooth"),
+        ("[train]\nfriction_smooth = nan\n", "train.friction_smooth"),
     ],
 )
 def test_bad_tuning_config_names_the_key(cfg_text, key):
@@ -124,3 +126,21 @@ def test_a_plant_with_other_kinematics_is_refused():
     plant = sc.robot._replace(d=sc.robot.d * 1.1)
     with pytest.raises(ValueError, match="'d'"):
         L.rollout_cost(mj.paper_gains(), plant, jax.random.PRNGKey(0), sc, phi=jnp.asarray(0.1))
+
+
+def test_friction_smooth_smooths_the_training_plant_only():
+    """train.friction_smooth: training rollouts (tanh sign) see the plant's Coulomb sign as
+    tanh(qd / W); the exact-sign rollouts (held-out evaluation, CMA-ES) the exact plant -- the same
+    cost as a scenario without the smoothing, and a different one from the smoothed training run."""
+    import marse_jax as mj
+    from tuning import loss as L
+
+    cfg = lambda w: C.validate_tuning({"scenario": {"duration": 0.2}, "train": {"friction_smooth": w}})
+    sm, ex = L.make_scenario(cfg(0.5)), L.make_scenario(cfg(0.0))
+    assert sm.loop.friction_smooth == 0.5 and ex.loop.friction_smooth == 0.0
+    plants, keys, _ = L.draw(jax.random.PRNGKey(0), 1, ex)
+    one = jax.tree.map(lambda x: x[0], plants)
+    g = mj.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+    cost = lambda sc, exact: float(L.rollout_cost(g, one, keys[0], sc, 0.1, exact_sign=exact)[0])
+    assert cost(sm, True) == cost(ex, True)
+    assert abs(cost(sm, False) - cost(ex, False)) > 1e-6 * cost(ex, False)

@@ -39,7 +39,7 @@ DEFAULTS = {
         "init": "configs/tune_init.toml", "steps": 40, "seeds": 4, "eval_seeds": 16, "learning_rate": 0.05,
         "clip_norm": 1.0, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
         "tune": list(GAIN_KEYS), "checkpoint_every": 0, "seed": 0, "grad_window_s": 0.0,
-        "parallel_windows": False,
+        "parallel_windows": False, "friction_smooth": 0.0,
     },
 }
 
@@ -134,6 +134,7 @@ def validate_tuning(cfg: dict) -> dict:
     if 0 < t["grad_window_s"] * s["control_rate"] < 1:
         _fail("train.grad_window_s", f"{t['grad_window_s']} s is shorter than one control period",
               f"use 0 (no truncation) or at least {1 / s['control_rate']} s")
+    t["friction_smooth"] = _number("train.friction_smooth", t["friction_smooth"], lo=0.0, hi=10.0)
     if not isinstance(t["parallel_windows"], bool):
         _fail("train.parallel_windows", f"expected true or false, got {t['parallel_windows']!r}", "write true or false")
     if not isinstance(t["per_joint"], bool):

@@ -58,7 +58,7 @@ def make_scenario(cfg: dict, mode: str | None = None, dtype: str | None = None) 
     loop = mj.LoopConfig(mode=mode, h=h, substeps=s["substeps"], disturbance_sigma=s["disturbance_sigma"],
                          checkpoint_every=t["checkpoint_every"], integrator=s["integrator"] if mode == "sampled" else "rk4",
                          unroll=s["unroll"], grad_window=int(round(t["grad_window_s"] * s["control_rate"])),
-                         parallel_windows=t["parallel_windows"])
+                         parallel_windows=t["parallel_windows"], friction_smooth=t["friction_smooth"])
     ref = RF.hand_to_mouth() if s["reference"] == "hand_to_mouth" else RF.sine()
     return Scenario(
         controller=mj.get_controller(s["controller"]), reference=ref, duration=s["duration"], loop=loop,
@@ -140,7 +140,9 @@ FIXED = ("alpha", "a", "d", "theta_offset", "gravity")  # the kinematics: no pla
 
 
 def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=False):
-    """(cost, diverged, trajectory) of one rollout. ``phi``: boundary-layer width (tanh sign).
+    """(cost, diverged, trajectory) of one rollout. ``phi``: boundary-layer width (tanh sign);
+    ``exact_sign``: the controller's exact sign and the exact plant (no ``friction_smooth``), as
+    the held-out evaluation and CMA-ES run it.
     ``plant``: one of :func:`draw`'s plants. Draws vary masses, inertias and friction only; the
     kinematic fields (FIXED) are taken from ``sc.robot``, constants of the compiled program, so
     that the Pallas kernels compile them in (pallas_plant: kinematics compiled in, the rest
@@ -154,8 +156,10 @@ def rollout_cost(gains: Gains, plant, key, sc: Scenario, phi=None, exact_sign=Fa
         _check_fixed(plant, sc.robot)
         plant = _fixed(plant, sc.robot)
     opts = sc.options._replace(sign="exact") if exact_sign else sc.options._replace(sign="tanh", phi=phi)
+    # exact_sign: the exact plant too (train.friction_smooth smooths the plant's Coulomb sign in training only)
+    loop = sc.loop._replace(friction_smooth=0.0) if exact_sign else sc.loop
     q0 = sc.reference(jnp.asarray(0.0, plant.mass.dtype))[0] if sc.q0 is None else sc.q0
-    tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=sc.loop, options=opts, q0=q0, backend=sc.backend)
+    tr = mj.rollout(plant, sc.nominal, sc.controller, gains, sc.reference, sc.duration, key, cfg=loop, options=opts, q0=q0, backend=sc.backend)
     ise, effort, tv, ws = cost_terms(tr, plant, sc)
     cost = jnp.where(tr.diverged, DIVERGED_COST, ise + effort + tv + ws)
     return cost, tr.diverged, tr

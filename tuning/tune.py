@@ -1,7 +1,7 @@
 """`marse-tune`: gradient-based gain tuning of the closed loop (the README's main job).
 
     marse-tune [--config configs/default.toml] [--out configs/tuned/default.toml] [--steps N]
-               [--seeds N] [--duration S] [--dtype float32] [--grad-window S] [--resume]
+               [--seeds N] [--duration S] [--dtype float32] [--grad-window S] [--friction-smooth W] [--resume]
 
 Adam (optax, with global-norm clipping and a cosine schedule) on log-gains; the gradient of the
 batch loss (tuning/loss.py) by reverse mode through the rollout's scan, with block
@@ -35,6 +35,8 @@ def _parse(argv):
     ap.add_argument("--dtype", choices=["float64", "float32"], help="override scenario.dtype (training rollouts; evaluation is float64)")
     ap.add_argument("--grad-window", type=float, metavar="S",
                     help="override train.grad_window_s (truncated backpropagation: windows of S s; 0: the whole gradient)")
+    ap.add_argument("--friction-smooth", type=float, metavar="W",
+                    help="override train.friction_smooth (training rollouts: the plant's Coulomb sign as tanh(qd / W); 0: exact)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt.npz")
     ap.add_argument("--no-report", action="store_true", help="skip the held-out evaluation (tests)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the CMA-ES baseline at equal rollout budget")
@@ -46,7 +48,8 @@ def load_config(args):
 
     cfg = load_toml(args.config)
     for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration),
-                          ("scenario", "dtype", args.dtype), ("train", "grad_window_s", args.grad_window)):
+                          ("scenario", "dtype", args.dtype), ("train", "grad_window_s", args.grad_window),
+                          ("train", "friction_smooth", getattr(args, "friction_smooth", None))):
         if val is not None:
             cfg.setdefault(sec, {})[key] = val
     cfg = validate_tuning(cfg)
@@ -301,7 +304,11 @@ def report_markdown(cfg, hist, evals, timing, args, baseline=None):
               f"{cfg['scenario']['control_rate']:g} Hz, torque saturated and held, backlash, the plant by "
               f"{'RK4' if cfg['scenario']['integrator'] == 'rk4' else 'semi-implicit Euler'} x {cfg['scenario']['substeps']} per period); "
               "the continuous mode (RK4) "
-              "drops saturation and backlash, which it cannot represent.", ""]
+              "drops saturation and backlash, which it cannot represent."]
+    if t["friction_smooth"] > 0:
+        lines += ["", f"Training rollouts smoothed the plant's Coulomb sign as tanh(qd / {t['friction_smooth']:g} rad/s) "
+                  "(train.friction_smooth); every evaluation here and CMA-ES ran the exact plant."]
+    lines += [""]
     return "\n".join(lines) + "\n"
 
 
