@@ -342,9 +342,9 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         ks = head + jnp.arange(nw * W).reshape(nw, W)
         sg = jax.lax.stop_gradient
         fwd = machinery(*sg((plant_params, nominal, gains, consts, noise, disturbance_scale)), outputs=False)[2]
-        _, starts = jax.lax.scan(lambda c, kw: (fwd(c, kw)[0], c), sg(carry), ks)
+        _, ends = jax.lax.scan(lambda c, kw: (fwd(c, kw)[0],) * 2, sg(carry), ks[:-1])  # (the last window's end: not needed)
         # the first window starts from the rollout's own initial state, derivative and all
-        starts = jax.tree.map(lambda a, s: jnp.concatenate([a[None], sg(s[1:])]), carry, starts)
+        starts = jax.tree.map(lambda a, e: jnp.concatenate([a[None], sg(e)]), carry, ends)
         ends, o = jax.vmap(segment)(starts, ks)
         carry = jax.tree.map(lambda a: a[-1], ends)
         parts.append(tuple(x.reshape((nw * W,) + x.shape[2:]) for x in o))

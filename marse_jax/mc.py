@@ -60,14 +60,28 @@ def sample_draws(seed: int, index, ranges: dict, dtype):
     return jax.vmap(one)(jnp.asarray(index))
 
 
-def _plants(robot, draws: Draws, nominal_mass):
+def _plants(robot, draws: Draws, nominal_mass, backend="native"):
+    """The draws' plants and nominal models (stacked). For ``backend="pallas"`` as
+    :class:`marse_jax.draws.Drawn` of two affine families -- the plant in (body mass, friction
+    scale), the model in its mass error -- so that the kernels compile the families in and take
+    z per arm (3 / 24 s to compile the step / its adjoint on an H100 instead of 22 / 166 s for the
+    parameters as operands: README, Pallas section); every other backend reads the same numbers."""
     import jax
+    import jax.numpy as jnp
 
     from . import params as P
 
-    plant = jax.vmap(lambda b, f: P.scale_params(P.add_human_arm(robot, b), 1.0, f))(draws.body_mass, draws.friction_scale)
-    nominal = jax.vmap(lambda e: P.scale_params(P.add_human_arm(robot, nominal_mass), 1.0 + e, 1.0))(draws.model_error)
-    return plant, nominal
+    make_plant = lambda b, f: P.scale_params(P.add_human_arm(robot, b), 1.0, f)
+    make_model = lambda e: P.scale_params(P.add_human_arm(robot, nominal_mass), 1.0 + e, 1.0)
+    if backend == "pallas":
+        from .draws import Family
+
+        fp = Family(lambda z: make_plant(z[0], z[1]), 2, scale=(nominal_mass, 1.0))
+        fm = Family(lambda z: make_model(z[0]), 1, scale=(0.2,))
+        plant = jax.vmap(lambda b, f: fp(jnp.stack([b, f])))(draws.body_mass, draws.friction_scale)
+        nominal = jax.vmap(lambda e: fm(e[None]))(draws.model_error)
+        return plant, nominal
+    return jax.vmap(make_plant)(draws.body_mass, draws.friction_scale), jax.vmap(make_model)(draws.model_error)
 
 
 def _q0(setup, plant):
@@ -107,7 +121,7 @@ def make_chunk_fn(setup: Setup):
         return out
 
     def local(_, draws):
-        plant, nominal = _plants(setup.robot, draws, setup.nominal_mass)
+        plant, nominal = _plants(setup.robot, draws, setup.nominal_mass, setup.backend)
         return jax.vmap(lambda d, p, n: per_draw(d, p, n, None))(draws, plant, nominal)
 
     def chunk(draws, mjx_models):
@@ -227,7 +241,7 @@ def plot(out_dir, setup: Setup, res, draws, summary, seed, ranges, dtype):
     worst = [w["draw"] for w in summary["worst"][:3]]
     fig, axes = plt.subplots(len(worst), 1, figsize=(7, 2.2 * max(1, len(worst))), squeeze=False)
     d_all = sample_draws(seed, np.asarray(worst), ranges, dtype)
-    plant, nominal = _plants(setup.robot, d_all, setup.nominal_mass)
+    plant, nominal = _plants(setup.robot, d_all, setup.nominal_mass, setup.backend)
     models = None
     if setup.backend == "mjx":
         from .mjx_plant import mjx_models
