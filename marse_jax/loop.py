@@ -263,10 +263,10 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     n_run = head + (-(-rest // W) * W if W else -(-rest // B) * B if B else -(-rest // unit) * unit)
     noise = _noise_table(key, n_run, cfg, dt)
 
-    def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, outputs=True):
+    def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, mjx_model=mjx_model, outputs=True):
         """The loop's pieces (step body, flush, runs of steps) over these inputs: built once for
-        the rollout, and once more over stop_gradient'ed inputs for the forward pass of the
-        parallel windows (which only needs the states at the windows' starts)."""
+        the rollout, and again inside the parallel windows' forward and backward rules (over
+        their explicit arguments)."""
 
         def body(carry, k, blockvals=()):
             q, v, y, dyn, div, t_div, j_div = carry
@@ -333,21 +333,16 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         carry = flush(inner, blockvals) if head == b - 1 else (inner, blockvals)
 
     if W and cfg.parallel_windows:
-        # The windows side by side: one forward pass without derivatives gives every window's
-        # initial state, then all windows run (and are differentiated) at once as a batch -- the
-        # same values and the same truncated gradient as one window after the other, in ~W steps
-        # of sequential work for the differentiated part instead of n (a GPU at a small batch
-        # runs ten times the rollouts in about the time of one).
-        nw = (n_run - head) // W
-        ks = head + jnp.arange(nw * W).reshape(nw, W)
-        sg = jax.lax.stop_gradient
-        fwd = machinery(*sg((plant_params, nominal, gains, consts, noise, disturbance_scale)), outputs=False)[2]
-        _, ends = jax.lax.scan(lambda c, kw: (fwd(c, kw)[0],) * 2, sg(carry), ks[:-1])  # (the last window's end: not needed)
-        # the first window starts from the rollout's own initial state, derivative and all
-        starts = jax.tree.map(lambda a, e: jnp.concatenate([a[None], sg(e)]), carry, ends)
-        ends, o = jax.vmap(segment)(starts, ks)
-        carry = jax.tree.map(lambda a: a[-1], ends)
-        parts.append(tuple(x.reshape((nw * W,) + x.shape[2:]) for x in o))
+        # The windows side by side (cfg.parallel_windows): a forward pass over the whole horizon
+        # keeps the state at every checkpoint block's start (what rematerialisation keeps), and
+        # the backward pass runs all windows at once as one batch, each window's blocks in
+        # reverse (recomputed from their kept states, then differentiated), its cotangent cut at
+        # the window's start: the same values and the same truncated gradient as one window after
+        # the other, with ~W steps of sequential work in the backward pass instead of n (a GPU
+        # at a small batch runs ten times the rollouts in about the time of one).
+        diff = (plant_params, nominal, gains, consts, noise, jnp.asarray(disturbance_scale, dt), mjx_model)
+        o, carry = _parallel_windows(machinery, diff, carry, head, (n_run - head) // W, W, B or W)
+        parts.append(o)
     elif W:
         def window(c, x):
             i, ks = x
@@ -366,6 +361,91 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         div, t_div, j_div = _flags_until(outs, n, cfg, t_div, j_div, div)
     t, qs, vs, rs, es, us, ss = outs
     return Trajectory(t, qs, vs, rs, es, us, ss, div, t_div, j_div)
+
+
+def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
+    """(outputs, final carry) of ``nw`` windows of ``W`` steps from step ``head``, run in blocks of
+    ``Bk`` steps by ``machinery(*diff)``'s ``run``; reverse mode as described in ``_rollout``."""
+    nb = W // Bk
+    ks = head + jnp.arange(nw * W).reshape(nw, nb, Bk)
+    inexact = lambda x: jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+    from jax.custom_derivatives import SymbolicZero
+
+    def forward(diff, carry, keep):
+        run = machinery(*diff)[2]
+
+        def blk(c, kb):
+            c1, o = run(c, kb)
+            return c1, (c if keep else None, o)
+
+        c, (starts, o) = jax.lax.scan(blk, carry, ks.reshape(nw * nb, Bk))
+        o = tuple(x.reshape((nw * W,) + x.shape[2:]) for x in o)
+        return (o, c), starts
+
+    @jax.custom_vjp
+    def windows(diff, carry):
+        return forward(diff, carry, False)[0]
+
+    seen = {}  # which leaves of diff carry a derivative (fwd, traced first, tells bwd)
+
+    def fwd(diff, carry):
+        # symbolic zeros: only the inputs that carry a derivative get a cotangent (in tuning the
+        # plant's parameters do not; asking for theirs would run the plant kernels' heaviest adjoint)
+        seen["mask"] = [r.perturbed for r in jax.tree.leaves(diff)]
+        value = lambda t: jax.tree.map(lambda r: r.value, t)
+        out, starts = forward(value(diff), value(carry), True)
+        return out, (value(diff), starts)
+
+    def bwd(res, ct):
+        diff, starts = res
+        mask = seen["mask"]
+        d_leaves, d_tdef = jax.tree.flatten(diff)
+        pert = [x for x, m in zip(d_leaves, mask) if m]
+
+        def rebuild(p):
+            it = iter(p)
+            return jax.tree.unflatten(d_tdef, [next(it) if m else x for x, m in zip(d_leaves, mask)])
+
+        dense = lambda z: jnp.zeros(z.shape, z.dtype) if isinstance(z, SymbolicZero) else z
+        ct_o, ct_end = ct
+        ct_o = tuple(dense(x).reshape((nw, nb, Bk) + x.shape[1:]) for x in ct_o)
+        starts = jax.tree.map(lambda x: x.reshape((nw, nb) + x.shape[1:]), starts)
+        # the carry's float leaves carry derivatives; its counters and flags are re-run from the kept states
+        s_leaves, tdef = jax.tree.flatten(starts)
+        fl = [inexact(x) for x in s_leaves]
+        part = lambda c: [x for x, f in zip(jax.tree.leaves(c), fl) if f]
+        ints = lambda c: [x for x, f in zip(jax.tree.leaves(c), fl) if not f]
+
+        def whole(cf, c_int):
+            it_f, it_i = iter(cf), iter(c_int)
+            return jax.tree.unflatten(tdef, [next(it_f) if f else next(it_i) for f in fl])
+
+        def window(starts_w, ks_w, ct_o_w, ct_c):
+            def back(acc, x):
+                ct_c, ct_p = acc
+                c_j, k_j, ct_o_j = x
+                run = lambda p, cf: machinery(*rebuild(p))[2](whole(cf, ints(c_j)), k_j)
+                f = lambda p, cf: (lambda r: (part(r[0]), r[1]))(run(p, cf))
+                _, vjp = jax.vjp(f, pert, part(c_j))
+                p_j, ct_cj = vjp((ct_c, ct_o_j))
+                return (ct_cj, [a + b for a, b in zip(ct_p, p_j)]), None
+
+            zero_p = [jnp.zeros_like(x) for x in pert]
+            (ct_start, ct_p), _ = jax.lax.scan(back, (ct_c, zero_p), (starts_w, ks_w, ct_o_w), reverse=True)
+            return ct_start, ct_p
+
+        # each window's end receives no cotangent (cut), except the last one's: the final carry's
+        last = [dense(x) for x, f in zip(jax.tree.leaves(ct_end, is_leaf=lambda v: isinstance(v, SymbolicZero)), fl) if f]
+        ct_ends = [jnp.zeros((nw,) + x.shape, x.dtype).at[-1].set(x) for x in last]
+        ct_start, ct_p = jax.vmap(window)(starts, ks, ct_o, ct_ends)
+        it = iter([jnp.sum(x, 0) for x in ct_p])
+        ct_d = jax.tree.unflatten(d_tdef, [next(it) if m else None for m in mask])
+        it = iter([x[0] for x in ct_start])  # window 0 starts at the rollout's own initial state
+        ct_carry = jax.tree.unflatten(tdef, [next(it) if f else None for f in fl])
+        return ct_d, ct_carry
+
+    windows.defvjp(fwd, bwd, symbolic_zeros=True)
+    return windows(diff, carry)
 
 
 def _flat(o):
