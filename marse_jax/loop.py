@@ -65,7 +65,7 @@ class LoopConfig(NamedTuple):
     integrator: str = "rk4"  # sampled mode's plant integrator: "rk4" or "euler" (semi-implicit)
     unroll: int = 1  # steps per iteration of the compiled loop over steps (lax.scan's unroll; same results)
     grad_window: int = 0  # > 0: truncated backpropagation -- the state's derivative is cut every this many steps
-    parallel_windows: bool = False  # with grad_window: run the windows side by side (same values and gradient)
+    parallel_windows: bool = False  # with grad_window: the windows' backward passes side by side (same values and gradient)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
