@@ -11,8 +11,8 @@ temporaries). Variants (each the config's scenario with one change):
 
 * ``forward``     -- the batch loss without derivatives, the rollouts as one sequential loop
                      (grad_window 0): the sequential forward pass alone;
-* ``forward_win`` -- the batch loss as the config runs it, without derivatives (with parallel
-                     windows: the forward pass plus the windows side by side);
+* ``forward_win`` -- the batch loss as the config runs it, without derivatives (windows in
+                     sequence, or parallel windows' one forward pass);
 * ``vg``          -- value_and_grad as ``marse-tune`` runs it;
 * ``vg_seq``      -- value_and_grad with the windows one after the other (parallel_windows false);
 * ``vg_par``      -- value_and_grad with the windows side by side (parallel_windows true);
