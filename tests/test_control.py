@@ -362,3 +362,30 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
     assert bool(bad_s.diverged) and float(bad_s.diverged_time) > 0.064, float(bad_s.diverged_time)
     assert float(bad_p.diverged_time) == float(bad_s.diverged_time) and int(bad_p.diverged_joint) == int(bad_s.diverged_joint)
     np.testing.assert_array_equal(bad_p.q, bad_s.q)
+
+
+def test_parallel_windows_on_the_pallas_kernels_equal_the_compiled_plant_in_sequence():
+    """configs/gpu.toml's path: parallel windows with the Pallas plant and model kernels (their own
+    custom_vjp / custom_vmap inside the windows' backward batch; Pallas' interpreter here) against
+    the windows in sequence on the compiled C++ plant: the same loss and gradient."""
+    p = mj.etsmarse_params()
+    plant = mj.scale_params(mj.add_human_arm(p, 90.0), 1.0, 1.3)
+    nominal = mj.add_human_arm(p, 75.0)
+    ref = RF.hand_to_mouth()
+    opts = C.ControlOptions(sign="tanh", phi=0.2, memory_s=0.05, gl_block=16)
+    g0 = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+
+    def J(g, par, backend):
+        cfg = R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
+                           checkpoint_every=32, grad_window=32, parallel_windows=par)
+        tr = R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, 0.064, jax.random.PRNGKey(3), cfg=cfg, options=opts,
+                       q0=ref(0.0)[0], backend=backend)
+        return jnp.sum(tr.e ** 2) + 1e-6 * jnp.sum(tr.u ** 2)
+
+    vg = jax.jit(jax.value_and_grad(J), static_argnums=(1, 2))
+    (v0, g_seq), (v1, g_par) = vg(g0, False, "ffi"), vg(g0, True, "pallas")
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-12)
+    for f in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks"):
+        a, b = np.asarray(getattr(g_par, f)), np.asarray(getattr(g_seq, f))
+        assert np.max(np.abs(b)) > 0, f
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.max(np.abs(b)), err_msg=f"d/d{f}")
