@@ -386,19 +386,18 @@ def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
     def windows(diff, carry):
         return forward(diff, carry, False)[0]
 
-    seen = {}  # which leaves of diff carry a derivative (fwd, traced first, tells bwd)
-
     def fwd(diff, carry):
         # symbolic zeros: only the inputs that carry a derivative get a cotangent (in tuning the
-        # plant's parameters do not; asking for theirs would run the plant kernels' heaviest adjoint)
-        seen["mask"] = [r.perturbed for r in jax.tree.leaves(diff)]
+        # plant's parameters do not; asking for theirs would run the plant kernels' heaviest
+        # adjoint). Which ones travels to bwd in the residuals' structure: () or None per leaf.
+        flags = tuple(() if r.perturbed else None for r in jax.tree.leaves(diff))
         value = lambda t: jax.tree.map(lambda r: r.value, t)
         out, starts = forward(value(diff), value(carry), True)
-        return out, (value(diff), starts)
+        return out, (value(diff), starts, flags)
 
     def bwd(res, ct):
-        diff, starts = res
-        mask = seen["mask"]
+        diff, starts, flags = res
+        mask = [f is not None for f in flags]
         d_leaves, d_tdef = jax.tree.flatten(diff)
         pert = [x for x, m in zip(d_leaves, mask) if m]
 
