@@ -263,7 +263,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     n_run = head + (-(-rest // W) * W if W else -(-rest // B) * B if B else -(-rest // unit) * unit)
     noise = _noise_table(key, n_run, cfg, dt)
 
-    def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, mjx_model=mjx_model, outputs=True):
+    def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, mjx_model=mjx_model):
         """The loop's pieces (step body, flush, runs of steps) over these inputs: built once for
         the rollout, and again inside the parallel windows' forward and backward rules (over
         their explicit arguments)."""
@@ -286,7 +286,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
             # Once diverged, report the frozen last finite state (no torque, no surface).
             r = out[3]
             frozen = (t_now, q, v, r, r - q, jnp.zeros_like(q), jnp.zeros_like(q))
-            out = keep(out, frozen) if outputs else None
+            out = keep(out, frozen)
             return (q1, v1, y1, split(st1), div, t_div, j_div), out
 
         def flush(carry, blockvals):
@@ -449,7 +449,7 @@ def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
 
 def _flat(o):
     """Outputs of a scan over blocks of steps, (blocks, steps, ...) -> (blocks * steps, ...)."""
-    return None if o is None else tuple(x.reshape((-1,) + x.shape[2:]) for x in o)
+    return tuple(x.reshape((-1,) + x.shape[2:]) for x in o)
 
 
 def _in_dtype(reference, dt):
