@@ -72,11 +72,12 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     from tuning.config import atomic_write
-    from tuning.tune import load_config
+    from tuning.tune import _parse, load_config
 
-    targs = argparse.Namespace(config=args.config, out="/tmp/profile_tune.toml", steps=None, seeds=args.seeds,
-                               duration=args.duration, dtype=args.dtype, grad_window=args.grad_window)
-    cfg0, table = load_config(targs)
+    # marse-tune's own argument parsing and overrides, with this script's overrides
+    over = {"--seeds": args.seeds, "--duration": args.duration, "--dtype": args.dtype, "--grad-window": args.grad_window}
+    cfg0, table = load_config(_parse(["--config", args.config, "--out", "/tmp/profile_tune.toml"]
+                                     + [x for k, v in over.items() if v is not None for x in (k, str(v))]))
     import jax
 
     jax.config.update("jax_enable_x64", True)  # as marse-tune: float64 unless the config says float32

@@ -49,7 +49,7 @@ def load_config(args):
     cfg = load_toml(args.config)
     for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration),
                           ("scenario", "dtype", args.dtype), ("train", "grad_window_s", args.grad_window),
-                          ("train", "friction_smooth", getattr(args, "friction_smooth", None))):
+                          ("train", "friction_smooth", args.friction_smooth)):
         if val is not None:
             cfg.setdefault(sec, {})[key] = val
     cfg = validate_tuning(cfg)
