@@ -19,6 +19,11 @@ temporaries). Variants (each the config's scenario with one change):
 * ``vg_noremat``  -- value_and_grad without block rematerialisation (checkpoint_every 0);
 * ``vg_par_noremat`` -- parallel windows and no rematerialisation;
 * ``vg_whole``    -- value_and_grad of the whole rollout (grad_window 0);
+* ``forward_fused`` -- ``forward`` with the whole control period as one Pallas kernel per period
+                     (``backend="fused"``, marse_jax.pallas_loop; the draws' family compiled in);
+* ``vg_fused``    -- ``vg`` with ``backend="fused"``: every forward control period one kernel (the
+                     sequential pass and the windows' recomputation); its reverse mode is the
+                     Pallas plant's XLA control period;
 * ``vg_bgains``   -- ``vg`` with the gains handed to the vmapped rollouts as a batched argument
                      (broadcast) instead of a shared constant: the gains' cotangent then sums per
                      rollout in the backward loop and over the batch once, not at every step.
@@ -54,7 +59,10 @@ CHANGES = {
     "vg_noremat": ({"checkpoint_every": 0}, True),
     "vg_whole": ({"grad_window_s": 0.0}, True),
     "vg_bgains": ({}, True),
+    "forward_fused": ({"grad_window_s": 0.0}, False),
+    "vg_fused": ({}, True),
 }
+SCENARIO = {"forward_fused": {"backend": "fused"}, "vg_fused": {"backend": "fused"}}  # variants that also change the scenario's fields
 
 
 def main(argv=None):
@@ -101,7 +109,7 @@ def main(argv=None):
         change, grad = CHANGES[name]
         cfg = copy.deepcopy(cfg0)
         cfg["train"].update(change)
-        sc = L.make_scenario(cfg)
+        sc = L.make_scenario(cfg)._replace(**SCENARIO.get(name, {}))
         plants, keys, _ = L.draw(key, t["seeds"], sc)
 
         def loss(th, plants=plants, keys=keys, sc=sc, batched=name == "vg_bgains"):

@@ -183,7 +183,7 @@ def rollout(
 def _rollout(plant_params, nominal, controller, gains, reference, duration, key, cfg, options, q0, qd0, backend,
              mjx_model, disturbance_scale) -> Trajectory:
     cfg.validate()
-    if backend != "pallas":  # a draws.Drawn reaches the Pallas plant step as such (its family compiled in), else as its ArmParams
+    if backend not in ("pallas", "fused"):  # a draws.Drawn reaches the Pallas kernels as such (its family compiled in), else as its ArmParams
         plant_params = draws.params_of(plant_params)
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")

@@ -61,7 +61,7 @@ def sample_draws(seed: int, index, ranges: dict, dtype):
 
 
 def _plants(robot, draws: Draws, nominal_mass, backend="native"):
-    """The draws' plants and nominal models (stacked). For ``backend="pallas"`` as
+    """The draws' plants and nominal models (stacked). For ``backend="pallas"`` and ``"fused"`` as
     :class:`marse_jax.draws.Drawn` of two affine families -- the plant in (body mass, friction
     scale), the model in its mass error -- so that the kernels compile the families in and take
     z per arm (3 / 24 s to compile the step / its adjoint on an H100 instead of 22 / 166 s for the
@@ -73,7 +73,7 @@ def _plants(robot, draws: Draws, nominal_mass, backend="native"):
 
     make_plant = lambda b, f: P.scale_params(P.add_human_arm(robot, b), 1.0, f)
     make_model = lambda e: P.scale_params(P.add_human_arm(robot, nominal_mass), 1.0 + e, 1.0)
-    if backend == "pallas":
+    if backend in ("pallas", "fused"):
         from .draws import Family
 
         fp = Family(lambda z: make_plant(z[0], z[1]), 2, scale=(nominal_mass, 1.0))

@@ -21,7 +21,9 @@ For the fractional controllers (NCFPIDSMC, NFSMC, FPID) with GL sums in blocks
 choice of :class:`~marse_jax.controllers.ControlOptions` is supported (the three switching
 functions, eq 8's two readings, shared or separate surface order, nominal friction on or off).
 Parameters of the plant and of the nominal model are compiled in when concrete, kernel operands
-(one set per arm, or shared) when traced; gains are always operands (shared by the batch, or one
+(one set per arm, or shared) when traced; a :class:`marse_jax.draws.Drawn` (tuning's and
+Monte-Carlo's draws) has its family compiled in and only its k coefficients per arm as operands, as
+in :mod:`marse_jax.pallas_plant`; gains are always operands (shared by the batch, or one
 set per arm). Reverse mode: a ``custom_vjp`` whose backward pass is the VJP of the XLA control
 period with the Pallas plant's kernels for the plant and the model term (whose own reverse mode is
 their adjoint kernels): gradients of the native loop, only the forward pass fused. Off a GPU the
@@ -37,6 +39,7 @@ import numpy as np
 
 from . import dynamics as D
 from .controllers import ControlOptions, Controller
+from .draws import Drawn
 from .fractional import GLBlocks
 from .pallas_plant import DYNAMIC, KINEMATIC, _Arm, _compiled_in, _friction, _integrate, _interpret, _links, _operands, _sign, _unkey
 from .params import N_JOINTS
@@ -50,7 +53,8 @@ NEAR = "tile"
 COL = 8  # a 7-vector of a packed operand takes 8 columns
 # Which parts of the law each controller has: (FPID, NFSMC) -- controllers._fractional_controller.
 FUSABLE = {"NCFPIDSMC": (True, True), "NFSMC": (False, True), "FPID": (True, False)}
-COEFS = ("K", "ki", "kd", "alpha", "head3", "lam", "c", "chead2", "ks")  # the gain rows of the kernel's coef operand
+COEFS = ("K", "ki", "kd", "alpha", "head3", "lam", "c", "chead2", "ks", "phi")  # the gain rows of the kernel's coef operand
+# (phi: the boundary layer, an operand so that tuning can anneal it without compiling again)
 PLANT_FIELDS = KINEMATIC + DYNAMIC + ("backlash", "torque_limit")
 NOMINAL_FIELDS = KINEMATIC + DYNAMIC
 
@@ -96,9 +100,9 @@ def _period(x, plant: _Arm, nom: _Arm, consts, opt):
         if sw == "exact":
             z = [_sign(s[j], 0.0) for j in J]
         elif sw == "tanh":
-            z = [jnp.tanh(s[j] / opt["phi"]) for j in J]
+            z = [jnp.tanh(s[j] / c["phi"][j]) for j in J]
         else:
-            z = [jnp.clip(s[j] / opt["phi"], -1.0, 1.0) for j in J]
+            z = [jnp.clip(s[j] / c["phi"][j], -1.0, 1.0) for j in J]
         F = _friction(nom, v, 0.0) if opt["model_friction"] else None
         u = [(u[j] + F[j] if F else u[j]) + c["ks"][j] * z[j] for j in J]
     if opt["fpid"]:
@@ -126,22 +130,36 @@ def _play(y, x, width):
 
 # the kernel's operands, in order, with their widths per arm (b: the GL block); the first seven are
 # always one per arm, the rest may be shared by the batch (one row)
-def _layout(b, plant_traced, nominal_traced):
+def _layout(b, plant_rows, nominal_rows):
     names = [("q", N_JOINTS), ("v", N_JOINTS), ("y", N_JOINTS), ("integral", N_JOINTS), ("E", N_JOINTS),
              ("rbuf", N_JOINTS * b), ("far", N_JOINTS * 4 * b), ("coef", len(COEFS) * COL), ("near", N_JOINTS * 4 * 2 * b),
              ("ref", 3 * COL), ("pos", 1)]
-    if plant_traced:
-        names.append(("plant", 24 * COL))  # pallas_plant._operands' 22 rows, the backlash, the torque limit
-    if nominal_traced:
-        names.append(("nominal", 22 * COL))
+    if plant_rows:  # traced: pallas_plant._operands' 22 rows, the backlash, the torque limit; a Drawn: its k z rows
+        names.append(("plant", plant_rows * COL))
+    if nominal_rows:
+        names.append(("nominal", nominal_rows * COL))
     return names
+
+
+def _rows(key, family, n):
+    """How many 7-wide operand rows parameters take: none compiled in, a draws.Family's k, else n."""
+    return 0 if key is not None else family.k if family is not None else n
+
+
+def _source(params, fields):
+    """(key, family) of the plant's or the nominal model's parameters: (the key of the concrete
+    values, None) -- compiled in --, (None, the family) for a draws.Drawn -- its family compiled in,
+    its z the operands --, or (None, None): every parameter an operand."""
+    if isinstance(params, Drawn):
+        return None, params.family
+    return _compiled_in(params, fields), None
 
 
 PER_ARM = 7  # the first PER_ARM operands of _layout are always batched
 OUTS = ("q", "v", "y", "integral", "u", "s")
 
 
-def _kernel_fn(statics, plant_key, nominal_key, b, names):
+def _kernel_fn(statics, plant_key, nominal_key, b, names, plant_family=None, nominal_family=None):
     from jax.experimental import pallas as pl
 
     P = _unkey(plant_key) if plant_key is not None else None
@@ -180,15 +198,25 @@ def _kernel_fn(statics, plant_key, nominal_key, b, names):
             flat = jax.lax.fori_loop(b - i, b, acc, [far[:, (j * b + i) * 4 + o] for j in range(N_JOINTS) for o in range(4)])
             past = [flat[4 * j:4 * j + 4] for j in range(N_JOINTS)]
         x["past"] = past
+        consts = lambda P: ([float(w) for w in P["backlash"]],
+                            None if np.all(np.isinf(P["torque_limit"])) else [float(w) for w in P["torque_limit"]])
+        rows = lambda name, n: [[col(name, m, j) for j in range(N_JOINTS)] for m in range(n)]
         if P is not None:
             plant = _Arm.from_constants(P)
-            bl = [float(w) for w in P["backlash"]]
-            lim = None if np.all(np.isinf(P["torque_limit"])) else [float(w) for w in P["torque_limit"]]
+            bl, lim = consts(P)
+        elif plant_family is not None:  # the family's base holds the backlash and the limits (draws.Family: no z moves them)
+            plant = _Arm.from_family(plant_family, rows("plant", plant_family.k))
+            bl, lim = consts({k: np.asarray(getattr(plant_family.base, k), np.float64) for k in ("backlash", "torque_limit")})
         else:
-            rows = [[col("plant", m, j) for j in range(N_JOINTS)] for m in range(24)]
-            plant = _Arm.from_operands(rows[:22])
-            bl, lim = rows[22], rows[23]
-        nom = _Arm.from_constants(N) if N is not None else _Arm.from_operands([[col("nominal", m, j) for j in range(N_JOINTS)] for m in range(22)])
+            r = rows("plant", 24)
+            plant = _Arm.from_operands(r[:22])
+            bl, lim = r[22], r[23]
+        if N is not None:
+            nom = _Arm.from_constants(N)
+        elif nominal_family is not None:
+            nom = _Arm.from_family(nominal_family, rows("nominal", nominal_family.k))
+        else:
+            nom = _Arm.from_operands(rows("nominal", 22))
         res, e = _period(x, plant, nom, (bl, lim), statics)
         for ref, vals in zip(outs[:len(OUTS)], res):
             for j in range(N_JOINTS):
@@ -201,14 +229,15 @@ def _kernel_fn(statics, plant_key, nominal_key, b, names):
 
 
 @functools.lru_cache(maxsize=32)
-def _op(statics_items, plant_key, nominal_key, b: int, block: int, interpret: bool, num_warps: int):
+def _op(statics_items, plant_key, nominal_key, b: int, block: int, interpret: bool, num_warps: int, plant_family=None,
+        nominal_family=None):
     """The kernel as a function of the flat operands of :func:`_layout` (each with its own leading
     batch shape, () when shared), batching under ``vmap`` into the same single launch."""
     from jax.experimental import pallas as pl
 
     statics = dict(statics_items)
-    names = _layout(b, plant_key is None, nominal_key is None)
-    kernel, n_in = _kernel_fn(statics, plant_key, nominal_key, b, names)
+    names = _layout(b, _rows(plant_key, plant_family, 24), _rows(nominal_key, nominal_family, 22))
+    kernel, n_in = _kernel_fn(statics, plant_key, nominal_key, b, names, plant_family, nominal_family)
     widths = [w for _, w in names]
 
     def launch(*xs):
@@ -243,12 +272,21 @@ def _op(statics_items, plant_key, nominal_key, b: int, block: int, interpret: bo
 
     @op.def_vmap
     def _rule(axis_size, in_batched, *xs):
-        # batched operands get one more leading axis, shared ones stay shared; op again, so any
-        # nesting of vmaps ends in one launch over all arms
-        lead = lambda x, bt: x.shape[:-1] if bt else None
-        full = jnp.broadcast_shapes(*(lead(x, bt) for x, bt in zip(xs, in_batched) if bt))
-        xs = [jnp.broadcast_to(x, full + x.shape[-1:]) if bt else x for x, bt in zip(xs, in_batched)]
-        return op(*xs), (True,) * (len(OUTS) + 1)
+        # The new axis goes in front of the batched operands' leading axes, after inserting the
+        # axes they lack: an operand batched by this vmap but shared by an inner one (a plant
+        # draw per rollout, under a vmap over the windows of each rollout) has fewer leading axes
+        # than the others, and broadcasting from the right would pair its new axis with theirs.
+        # Shared operands stay shared. op again, so any nesting of vmaps ends in one launch.
+        inner = [x.shape[1:-1] if bt else x.shape[:-1] for x, bt in zip(xs, in_batched)]
+        full = jnp.broadcast_shapes(*inner)
+
+        def lift(x, bt, lead):
+            if not bt:
+                return x
+            x = x.reshape(x.shape[:1] + (1,) * (len(full) - len(lead)) + x.shape[1:])
+            return jnp.broadcast_to(x, (axis_size,) + full + x.shape[-1:])
+
+        return op(*(lift(x, bt, ld) for x, bt, ld in zip(xs, in_batched, inner))), (True,) * (len(OUTS) + 1)
 
     return op
 
@@ -263,7 +301,7 @@ def _coefs(gains, st, options):
     c = gains.alpha * (mus if options.eq8 == "paper" else 1.0)
     K = gains.kp + gains.ki * head[..., 1] + gains.kd * head[..., 0]
     rows = dict(K=K, ki=gains.ki, kd=gains.kd, alpha=gains.alpha, head3=head[..., 3], lam=gains.lam, c=c,
-                chead2=c * head[..., 2], ks=gains.ks)
+                chead2=c * head[..., 2], ks=gains.ks, phi=jnp.asarray(options.phi, K.dtype))
     return _pack([rows[k] for k in COEFS])
 
 
@@ -283,11 +321,13 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         raise ValueError("backend='fused': the controller state has no GL blocks (ControlOptions.gl_block = 0)")
     fpid, nfsmc = FUSABLE[controller.name]
     b = int(options.gl_block)
-    statics = dict(near=NEAR, fpid=fpid, nfsmc=nfsmc, switch=options.sign, phi=float(options.phi), model_friction=bool(options.model_friction),
+    statics = dict(near=NEAR, fpid=fpid, nfsmc=nfsmc, switch=options.sign, model_friction=bool(options.model_friction),
                    T=float(cfg.h), substeps=int(cfg.substeps), method=cfg.integrator, smooth=float(cfg.friction_smooth))
-    pk = _compiled_in(plant_params, PLANT_FIELDS)
-    nk = _compiled_in(nominal, NOMINAL_FIELDS)
-    op = _op(tuple(sorted(statics.items())), pk, nk, b, int(block or BLOCK), _interpret(interpret), int(num_warps or NUM_WARPS))
+    pk, pf = _source(plant_params, PLANT_FIELDS)
+    nk, nf = _source(nominal, NOMINAL_FIELDS)
+    op = _op(tuple(sorted(statics.items())), pk, nk, b, int(block or BLOCK), _interpret(interpret), int(num_warps or NUM_WARPS), pf, nf)
+    z_rows = lambda d, dt: _pack([jnp.broadcast_to(jnp.asarray(d.z, dt)[..., k, None], d.z.shape[:-1] + (N_JOINTS,))
+                                  for k in range(d.family.k)])  # z_k repeated over the joints
 
     @jax.custom_vjp
     def fused(plant_params, nominal, gains, st, q, v, y, r, rd, rdd, E):
@@ -297,10 +337,14 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         xs = [q, v, y, st.integral, E, gl.rbuf.reshape(gl.rbuf.shape[:-2] + (-1,)), gl.far.reshape(gl.far.shape[:-3] + (-1,)),
               _coefs(gains, st, options).astype(dt), jnp.broadcast_to(near, near.shape[:-3] + (N_JOINTS, 4, 2 * b)).reshape(near.shape[:-3] + (-1,)),
               _pack([r, rd, rdd]).astype(dt), (gl.count % b).astype(jnp.int32).reshape(gl.count.shape + (1,))]
-        if pk is None:
+        if pf is not None:
+            xs.append(z_rows(plant_params, dt))
+        elif pk is None:
             pp = plant_params
             xs.append(_pack(_operands(pp, dt) + [jnp.asarray(pp.backlash, dt), jnp.asarray(pp.torque_limit, dt)]).astype(dt))
-        if nk is None:
+        if nf is not None:
+            xs.append(z_rows(nominal, dt))
+        elif nk is None:
             xs.append(_pack(_operands(nominal, dt)).astype(dt))
         q1, v1, y1, integ1, u, s, rbuf1 = op(*xs)
         gl1 = GLBlocks(rbuf1.reshape(gl.rbuf.shape), gl.fdl, gl.far, gl.count + 1, gl.spec, gl.near)

@@ -78,6 +78,38 @@ def test_fused_with_traced_parameters_gains_and_orders():
     assert float(jnp.max(jnp.abs(a.q[0] - a.q[2]))) > 1e-4  # the draws changed the loop
 
 
+def test_fused_with_drawn_families(monkeypatch):
+    """Tuning's and Monte-Carlo's draws (marse_jax.draws.Drawn: the family compiled in, z per arm
+    the only operands): plant in (body mass, friction scale) and nominal model in its mass error,
+    equal to the native loop on the same parameters (which reads the Drawn as its ArmParams)."""
+    base = _plant()
+    fp = mj.draws.Family(lambda z: mj.scale_params(mj.add_human_arm(base, z[0]), 1.0, z[1]), 2, scale=(70.0, 1.0))
+    fm = mj.draws.Family(lambda z: mj.scale_params(base, 1.0 + z[0], 1.0), 1, scale=(0.2,))
+    ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
+    # (smooth plant friction: starting at rest, the exact Coulomb sign of a velocity of 1e-18 of
+    # either sign is +-F_c, so rounding alone would part any two forms of the plant)
+    cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, integrator="euler", substeps=1, friction_smooth=0.01)
+    opts = mj.ControlOptions(memory_s=0.03, gl_block=8, sign="tanh")
+    keys = jax.random.split(jax.random.key(3), 3)
+    z = jnp.array([[50.0, 0.7], [70.0, 1.0], [95.0, 1.4]])
+    err = jnp.array([-0.2, 0.0, 0.25])
+    g = mj.make_gains(**GAINS)
+
+    def one(zp, e, k, be):
+        return mj.rollout(fp(zp), fm(e[None]), ctrl, g, ref, 0.064, k, cfg=cfg, options=opts, backend=be)
+
+    # nested vmaps, the draws outside, two noise keys per draw inside: the draws' operands are shared
+    # by the inner vmap and batched by the outer one (as a rollout's draw is under parallel windows)
+    seen, op = [], pallas_loop._op
+    monkeypatch.setattr(pallas_loop, "_op", lambda *a: seen.append(a[-2:]) or op(*a))
+    keys = keys[:2]
+    a, b = (jax.jit(jax.vmap(lambda zp, e, be=be: jax.vmap(lambda k: one(zp, e, k, be))(keys)))(z, err) for be in ("native", "fused"))
+    assert seen and all(f == (fp, fm) for f in seen)  # the kernel got the families, not the parameters as operands
+    np.testing.assert_allclose(b.q, a.q, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-9)
+    assert float(jnp.max(jnp.abs(a.q[0, 0] - a.q[2, 0]))) > 1e-4  # the draws changed the loop
+
+
 def test_fused_kernel_lowers_for_a_gpu(monkeypatch):
     """The float32 loop lowers for CUDA without a GPU, x64 off as there, with the parameters compiled
     in and drawn: ONE Triton kernel per control period, its block buffer updated in place (aliased)."""
