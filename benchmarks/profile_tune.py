@@ -24,6 +24,8 @@ temporaries). Variants (each the config's scenario with one change):
 * ``vg_fused``    -- ``vg`` with ``backend="fused"``: every forward control period one kernel (the
                      sequential pass and the windows' recomputation); its reverse mode is the
                      Pallas plant's XLA control period;
+* ``forward_fused_b32``, ``vg_fused_b32`` -- the same with 32 arms per kernel program instead of
+                     128 (at 1024 rollouts: 32 programs instead of 8 on a GPU of 132 SMs);
 * ``vg_bgains``   -- ``vg`` with the gains handed to the vmapped rollouts as a batched argument
                      (broadcast) instead of a shared constant: the gains' cotangent then sums per
                      rollout in the backward loop and over the batch once, not at every step.
@@ -61,8 +63,11 @@ CHANGES = {
     "vg_bgains": ({}, True),
     "forward_fused": ({"grad_window_s": 0.0}, False),
     "vg_fused": ({}, True),
+    "forward_fused_b32": ({"grad_window_s": 0.0}, False),
+    "vg_fused_b32": ({}, True),
 }
-SCENARIO = {"forward_fused": {"backend": "fused"}, "vg_fused": {"backend": "fused"}}  # variants that also change the scenario's fields
+SCENARIO = {k: {"backend": "fused"} for k in CHANGES if "fused" in k}  # variants that also change the scenario's fields
+FUSED_BLOCK = {"forward_fused_b32": 32, "vg_fused_b32": 32}  # arms per program of the fused kernel (default pallas_loop.BLOCK)
 
 
 def main(argv=None):
@@ -105,11 +110,17 @@ def main(argv=None):
           f"{cfg0['scenario']['duration']} s ({periods} periods), grad window {t['grad_window_s']} s"
           f"{' parallel' if t['parallel_windows'] else ''}, checkpoint every {t['checkpoint_every']}", flush=True)
     rows, comps = {}, {}
+    from marse_jax import pallas_loop
+
+    BLOCK0 = pallas_loop.BLOCK
     for name in args.variants + ([args.trace] if args.trace and args.trace not in args.variants else []):
         change, grad = CHANGES[name]
         cfg = copy.deepcopy(cfg0)
         cfg["train"].update(change)
         sc = L.make_scenario(cfg)._replace(**SCENARIO.get(name, {}))
+        from marse_jax import pallas_loop
+
+        pallas_loop.BLOCK = FUSED_BLOCK.get(name, BLOCK0)
         plants, keys, _ = L.draw(key, t["seeds"], sc)
 
         def loss(th, plants=plants, keys=keys, sc=sc, batched=name == "vg_bgains"):

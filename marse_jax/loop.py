@@ -263,15 +263,16 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     n_run = head + (-(-rest // W) * W if W else -(-rest // B) * B if B else -(-rest // unit) * unit)
     noise = _noise_table(key, n_run, cfg, dt)
 
-    def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, mjx_model=mjx_model):
+    def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, mjx_model=mjx_model, phi=options.phi):
         """The loop's pieces (step body, flush, runs of steps) over these inputs: built once for
         the rollout, and again inside the parallel windows' forward and backward rules (over
-        their explicit arguments)."""
+        their explicit arguments; ``phi``, the boundary layer, is one: tuning anneals it, traced)."""
+        opts = options._replace(phi=phi)
 
         def body(carry, k, blockvals=()):
             q, v, y, dyn, div, t_div, j_div = carry
             st = merge(dyn, blockvals, consts)
-            (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model, disturbance_scale, backend)
+            (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, opts, k, q, v, y, st, mjx_model, disturbance_scale, backend)
             bad, joint = _bad(q1, v1, cfg)
             new_div = bad & ~div
             t_now = out[0]
@@ -291,7 +292,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
 
         def flush(carry, blockvals):
             q, v, y, dyn, *flags = carry
-            st = controller.flush(merge(dyn, blockvals, consts), gains, h, options)
+            st = controller.flush(merge(dyn, blockvals, consts), gains, h, opts)
             return (q, v, y, split(st), *flags), pick(st, "block")
 
         def run(carry, ks):
@@ -340,7 +341,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         # the window's start: the same values and the same truncated gradient as one window after
         # the other, with ~W steps of sequential work in the backward pass instead of n (a GPU
         # at a small batch runs ten times the rollouts in about the time of one).
-        diff = (plant_params, nominal, gains, consts, noise, jnp.asarray(disturbance_scale, dt), mjx_model)
+        diff = (plant_params, nominal, gains, consts, noise, jnp.asarray(disturbance_scale, dt), mjx_model, jnp.asarray(options.phi, dt))
         o, carry = _parallel_windows(machinery, diff, carry, head, (n_run - head) // W, W, B or W)
         parts.append(o)
     elif W:
@@ -367,7 +368,10 @@ def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
     """(outputs, final carry) of ``nw`` windows of ``W`` steps from step ``head``, run in blocks of
     ``Bk`` steps by ``machinery(*diff)``'s ``run``; reverse mode as described in ``_rollout``."""
     nb = W // Bk
-    ks = head + jnp.arange(nw * W).reshape(nw, nb, Bk)
+    # the step indices, made where they are used: an array made here would be a value of the
+    # enclosing trace closed over by the rules below, which JAX may trace again later (under the
+    # fused kernel's custom_vjp it then escapes its trace: UnexpectedTracerError)
+    steps = lambda: head + jnp.arange(nw * W).reshape(nw, nb, Bk)
     inexact = lambda x: jnp.issubdtype(jnp.result_type(x), jnp.inexact)
     from jax.custom_derivatives import SymbolicZero
 
@@ -378,7 +382,7 @@ def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
             c1, o = run(c, kb)
             return c1, (c if keep else None, o)
 
-        c, (starts, o) = jax.lax.scan(blk, carry, ks.reshape(nw * nb, Bk))
+        c, (starts, o) = jax.lax.scan(blk, carry, steps().reshape(nw * nb, Bk))
         o = tuple(x.reshape((nw * W,) + x.shape[2:]) for x in o)
         return (o, c), starts
 
@@ -436,7 +440,7 @@ def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
         # each window's end receives no cotangent (cut), except the last one's: the final carry's
         last = [dense(x) for x, f in zip(jax.tree.leaves(ct_end, is_leaf=lambda v: isinstance(v, SymbolicZero)), fl) if f]
         ct_ends = [jnp.zeros((nw,) + x.shape, x.dtype).at[-1].set(x) for x in last]
-        ct_start, ct_p = jax.vmap(window)(starts, ks, ct_o, ct_ends)
+        ct_start, ct_p = jax.vmap(window)(starts, steps(), ct_o, ct_ends)
         it = iter([jnp.sum(x, 0) for x in ct_p])
         ct_d = jax.tree.unflatten(d_tdef, [next(it) if m else None for m in mask])
         it = iter([x[0] for x in ct_start])  # window 0 starts at the rollout's own initial state

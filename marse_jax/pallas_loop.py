@@ -329,13 +329,15 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
     z_rows = lambda d, dt: _pack([jnp.broadcast_to(jnp.asarray(d.z, dt)[..., k, None], d.z.shape[:-1] + (N_JOINTS,))
                                   for k in range(d.family.k)])  # z_k repeated over the joints
 
+    # phi (the boundary layer) is an argument, not read from the closure: tuning anneals it, and a
+    # traced value closed over by a custom_vjp would leak out of the backward passes that re-run it
     @jax.custom_vjp
-    def fused(plant_params, nominal, gains, st, q, v, y, r, rd, rdd, E):
+    def fused(plant_params, nominal, gains, st, q, v, y, r, rd, rdd, E, phi):
         dt = q.dtype
         gl = st.gl
         near = jnp.pad(jnp.asarray(gl.near, dt), [(0, 0)] * (gl.near.ndim - 1) + [(0, 1)])  # (.., 7, 4, 2b)
         xs = [q, v, y, st.integral, E, gl.rbuf.reshape(gl.rbuf.shape[:-2] + (-1,)), gl.far.reshape(gl.far.shape[:-3] + (-1,)),
-              _coefs(gains, st, options).astype(dt), jnp.broadcast_to(near, near.shape[:-3] + (N_JOINTS, 4, 2 * b)).reshape(near.shape[:-3] + (-1,)),
+              _coefs(gains, st, options._replace(phi=phi)).astype(dt), jnp.broadcast_to(near, near.shape[:-3] + (N_JOINTS, 4, 2 * b)).reshape(near.shape[:-3] + (-1,)),
               _pack([r, rd, rdd]).astype(dt), (gl.count % b).astype(jnp.int32).reshape(gl.count.shape + (1,))]
         if pf is not None:
             xs.append(z_rows(plant_params, dt))
@@ -354,7 +356,7 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         # Pallas plant's kernels, whose reverse mode is their adjoint kernels (pallas_plant.ADJOINT)
         from .loop import _control_period
 
-        return _control_period(*a[:2], controller, *a[2:], cfg, options, None, "pallas")
+        return _control_period(*a[:2], controller, *a[2:-1], cfg, options._replace(phi=a[-1]), None, "pallas")
 
     def fwd(*a):
         return fused(*a), a
@@ -363,4 +365,4 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         return jax.vjp(period, *res)[1](g)
 
     fused.defvjp(fwd, bwd)
-    return fused(plant_params, nominal, gains, st, q, v, y, r, rd, rdd, E)
+    return fused(plant_params, nominal, gains, st, q, v, y, r, rd, rdd, E, jnp.asarray(options.phi))

@@ -233,7 +233,7 @@ def test_bad_gains_are_refused(field, value, words):
         C.make_gains(kp=np.ones(6), ki=1, kd=1, mu=1.5, alpha=1, lam=1, ks=1)
 
 
-@pytest.mark.parametrize("mode", ["sampled", "continuous"])
+@pytest.mark.parametrize("mode", ["sampled", pytest.param("continuous", marks=pytest.mark.slow)])  # (~30 s)
 def test_gl_blocks_rollout_equals_per_step_sums(mode):
     """The closed loop with its GL sums in blocks (ControlOptions.gl_block: FFT far part per block)
     against the per-step ring-buffer sums (checked against hand computation above): equal to

@@ -19,6 +19,7 @@ def _run(out, devices, chunk, extra=()):
     return json.loads((out / "summary.json").read_text()), np.load(out / "draws.npz")
 
 
+@pytest.mark.slow  # ~60 s; sharding itself is held to one device in the default suite by test_tuning's sharded loss
 def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     one, d1 = _run(tmp_path / "one", 1, 3)  # 3 chunks of 3, the last wrapping round
     four, d4 = _run(tmp_path / "four", 4, 1)  # 2 chunks of 4, one draw per device

@@ -55,6 +55,7 @@ def test_fused_rollout_equals_native(name, loop, opt, monkeypatch):
     assert float(jnp.max(jnp.abs(a.q))) > 1e-2
 
 
+@pytest.mark.slow  # ~25 s; tuning and Monte-Carlo hand draws over as families (test_fused_with_drawn_families)
 def test_fused_with_traced_parameters_gains_and_orders():
     """As in a Monte-Carlo run or a tuning batch: the plant and the nominal model drawn per rollout
     (kernel operands, not constants), and gains -- the fractional order too, so the GL weights -- one

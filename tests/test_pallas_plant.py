@@ -49,7 +49,7 @@ def test_equation_of_motion_and_inverse_dynamics_match_mujoco():
         np.testing.assert_allclose(tau_id[k], M @ acc[k] + bias, rtol=0, atol=1e-10, err_msg=f"state {k}")
 
 
-@pytest.mark.parametrize("method,smooth", [("euler", 0.05), ("rk4", 0.0)])
+@pytest.mark.parametrize("method,smooth", [("euler", 0.05), pytest.param("rk4", 0.0, marks=pytest.mark.slow)])  # (rk4: ~25 s)
 def test_equals_the_xla_step(method, smooth, monkeypatch):
     """Batches that are no multiple of the kernel's block (70 arms in blocks of 32), nested vmaps
     (one axis each, the torque shared by one of them), one arm unbatched."""
@@ -119,6 +119,7 @@ def test_gradient_matches_finite_differences(method, adjoint, monkeypatch):
         assert_grad_matches_fd(tau, (q, v, t, p.mass), (0, 1, 2, 3))
 
 
+@pytest.mark.slow  # ~35 s; the Pallas loop is held to the compiled plant by test_control's parallel-windows test
 def test_rollout_with_pallas_backend_equals_native():
     """A batch of closed loops (boundary-layer sign, smooth friction: Lipschitz, so the two forms must
     agree to rounding; see tests/test_ffi_plant.py for why not the exact sign), with the plant's and
