@@ -118,8 +118,6 @@ def main(argv=None):
         cfg = copy.deepcopy(cfg0)
         cfg["train"].update(change)
         sc = L.make_scenario(cfg)._replace(**SCENARIO.get(name, {}))
-        from marse_jax import pallas_loop
-
         pallas_loop.BLOCK = FUSED_BLOCK.get(name, BLOCK0)
         plants, keys, _ = L.draw(key, t["seeds"], sc)
 
