@@ -29,6 +29,7 @@ tune10: $(VENV)/.installed
 	$(VENV)/bin/marse-tune --config configs/cpu10.toml --out results/tune10/window1.toml --no-baseline
 	$(VENV)/bin/marse-tune --config configs/cpu10.toml --grad-window 0 --out results/tune10/whole.toml --no-baseline
 	$(VENV)/bin/marse-tune --config configs/cpu10.toml --friction-smooth 0.01 --out results/tune10/window1_smooth.toml --no-baseline
+	$(VENV)/bin/marse-tune --config configs/cpu10_sample3.toml --out results/tune10/window1_sample3.toml --no-baseline
 
 paper: $(VENV)/.installed
 	$(VENV)/bin/marse-reproduce --out results/paper

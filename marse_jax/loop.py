@@ -66,6 +66,8 @@ class LoopConfig(NamedTuple):
     unroll: int = 1  # steps per iteration of the compiled loop over steps (lax.scan's unroll; same results)
     grad_window: int = 0  # > 0: truncated backpropagation -- the state's derivative is cut every this many steps
     parallel_windows: bool = False  # with grad_window: the windows' backward passes side by side (same values and gradient)
+    window_sample: int = 0  # > 0, with parallel_windows: differentiate only this many of the windows, drawn per
+    # rollout from its key, their gradients scaled by (windows / this): an unbiased estimate of the truncated gradient
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -80,6 +82,9 @@ class LoopConfig(NamedTuple):
             raise ValueError(f"disturbance_sigma = {self.disturbance_sigma}; must be >= 0")
         if int(self.grad_window) < 0:
             raise ValueError(f"grad_window = {self.grad_window}; need >= 0 (0: no truncation)")
+        if int(self.window_sample) < 0 or (int(self.window_sample) > 0 and not (self.parallel_windows and int(self.grad_window) > 0)):
+            raise ValueError(f"window_sample = {self.window_sample}; need >= 0, and > 0 only with grad_window > 0 and "
+                             "parallel_windows = True (it picks which of the parallel windows are differentiated)")
         return self
 
 
@@ -342,7 +347,13 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         # the other, with ~W steps of sequential work in the backward pass instead of n (a GPU
         # at a small batch runs ten times the rollouts in about the time of one).
         diff = (plant_params, nominal, gains, consts, noise, jnp.asarray(disturbance_scale, dt), mjx_model, jnp.asarray(options.phi, dt))
-        o, carry = _parallel_windows(machinery, diff, carry, head, (n_run - head) // W, W, B or W)
+        nw = (n_run - head) // W
+        chosen = None
+        if 0 < int(cfg.window_sample) < nw:  # which windows this rollout differentiates: from its own key, apart from the noise
+            if key is None:
+                raise ValueError("LoopConfig.window_sample draws the windows to differentiate from the rollout's key; give a key")
+            chosen = jax.random.permutation(jax.random.fold_in(key, WINDOW_SALT), nw)[:int(cfg.window_sample)]
+        o, carry = _parallel_windows(machinery, diff, carry, head, nw, W, B or W, chosen)
         parts.append(o)
     elif W:
         def window(c, x):
@@ -364,9 +375,14 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     return Trajectory(t, qs, vs, rs, es, us, ss, div, t_div, j_div)
 
 
-def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
+WINDOW_SALT = 0x57A1  # folded into a rollout's key to draw its windows for LoopConfig.window_sample
+
+
+def _parallel_windows(machinery, diff, carry, head, nw, W, Bk, pick=None):
     """(outputs, final carry) of ``nw`` windows of ``W`` steps from step ``head``, run in blocks of
-    ``Bk`` steps by ``machinery(*diff)``'s ``run``; reverse mode as described in ``_rollout``."""
+    ``Bk`` steps by ``machinery(*diff)``'s ``run``; reverse mode as described in ``_rollout``.
+    ``pick`` (m window indices, or None: all): the backward pass differentiates only these windows
+    and scales their sum by nw / m (LoopConfig.window_sample)."""
     nb = W // Bk
     # the step indices, made where they are used: an array made here would be a value of the
     # enclosing trace closed over by the rules below, which JAX may trace again later (under the
@@ -387,20 +403,20 @@ def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
         return (o, c), starts
 
     @jax.custom_vjp
-    def windows(diff, carry):
+    def windows(diff, carry, pick):
         return forward(diff, carry, False)[0]
 
-    def fwd(diff, carry):
+    def fwd(diff, carry, pick):
         # symbolic zeros: only the inputs that carry a derivative get a cotangent (in tuning the
         # plant's parameters do not; asking for theirs would run the plant kernels' heaviest
         # adjoint). Which ones travels to bwd in the residuals' structure: () or None per leaf.
         flags = tuple(() if r.perturbed else None for r in jax.tree.leaves(diff))
         value = lambda t: jax.tree.map(lambda r: r.value, t)
         out, starts = forward(value(diff), value(carry), True)
-        return out, (value(diff), starts, flags)
+        return out, (value(diff), starts, flags, value(pick))
 
     def bwd(res, ct):
-        diff, starts, flags = res
+        diff, starts, flags, pick = res
         mask = [f is not None for f in flags]
         d_leaves, d_tdef = jax.tree.flatten(diff)
         pert = [x for x, m in zip(d_leaves, mask) if m]
@@ -440,15 +456,24 @@ def _parallel_windows(machinery, diff, carry, head, nw, W, Bk):
         # each window's end receives no cotangent (cut), except the last one's: the final carry's
         last = [dense(x) for x, f in zip(jax.tree.leaves(ct_end, is_leaf=lambda v: isinstance(v, SymbolicZero)), fl) if f]
         ct_ends = [jnp.zeros((nw,) + x.shape, x.dtype).at[-1].set(x) for x in last]
-        ct_start, ct_p = jax.vmap(window)(starts, steps(), ct_o, ct_ends)
-        it = iter([jnp.sum(x, 0) for x in ct_p])
+        xs = (starts, steps(), ct_o, ct_ends)
+        if pick is None:
+            ct_start, ct_p = jax.vmap(window)(*xs)
+            it = iter([jnp.sum(x, 0) for x in ct_p])
+            first = [x[0] for x in ct_start]  # window 0 starts at the rollout's own initial state
+        else:  # the picked windows only, each standing for nw / m of them
+            ct_start, ct_p = jax.vmap(window)(*jax.tree.map(lambda x: x[pick], xs))
+            scale = nw / pick.shape[0]
+            it = iter([scale * jnp.sum(x, 0) for x in ct_p])
+            is0 = pick == 0
+            first = [scale * jnp.sum(jnp.where(is0.reshape(is0.shape + (1,) * (x.ndim - 1)), x, 0), 0) for x in ct_start]
         ct_d = jax.tree.unflatten(d_tdef, [next(it) if m else None for m in mask])
-        it = iter([x[0] for x in ct_start])  # window 0 starts at the rollout's own initial state
+        it = iter(first)
         ct_carry = jax.tree.unflatten(tdef, [next(it) if f else None for f in fl])
-        return ct_d, ct_carry
+        return ct_d, ct_carry, None
 
     windows.defvjp(fwd, bwd, symbolic_zeros=True)
-    return windows(diff, carry)
+    return windows(diff, carry, pick)
 
 
 def _flat(o):

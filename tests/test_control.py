@@ -364,6 +364,47 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
     np.testing.assert_array_equal(bad_p.q, bad_s.q)
 
 
+def test_window_sample_is_the_picked_windows_gradients_scaled():
+    """LoopConfig.window_sample = m: the backward pass differentiates m of the nw parallel windows,
+    drawn from the rollout's key, and scales them by nw / m. Against its definition: the same as
+    (nw / m) times the sum, over the picked windows, of the exact truncated gradient of the cost
+    restricted to each window's steps (which, summed over all windows, is the whole truncated
+    gradient: an unbiased estimate). The values are those of the whole rollout."""
+    p = mj.etsmarse_params()
+    plant = mj.scale_params(mj.add_human_arm(p, 90.0), 1.0, 1.3)
+    nominal = mj.add_human_arm(p, 75.0)
+    ref = RF.hand_to_mouth()
+    opts = C.ControlOptions(sign="tanh", phi=0.2, memory_s=0.05, gl_block=16)
+    W, nw, m = 32, 4, 2
+    g0 = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+
+    def J(g, key, mask, sample):
+        cfg = R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
+                           checkpoint_every=16, grad_window=W, parallel_windows=True, window_sample=sample)
+        tr = R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, nw * W * 1e-3, key, cfg=cfg, options=opts, q0=ref(0.0)[0], backend="ffi")
+        return jnp.sum(mask[:, None] * (tr.e ** 2 + 1e-6 * tr.u ** 2))
+
+    vg = jax.jit(jax.value_and_grad(J), static_argnums=3)
+    windows = np.repeat(np.eye(nw), W, axis=1)  # row w: the steps of window w
+    ones = jnp.ones(nw * W)
+    for seed in (3, 4):
+        key = jax.random.PRNGKey(seed)
+        per = [vg(g0, key, jnp.asarray(w), 0)[1] for w in windows]  # each window's exact truncated gradient
+        v_all, _ = vg(g0, key, ones, 0)
+        v, got = vg(g0, key, ones, m)
+        assert float(v) == float(v_all)
+        picked = np.asarray(jax.random.permutation(jax.random.fold_in(key, R.WINDOW_SALT), nw)[:m])
+        assert len(set(picked.tolist())) == m
+        want = jax.tree.map(lambda *x: nw / m * sum(x[i] for i in picked), *per)
+        for f in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks"):
+            a, b = np.asarray(getattr(got, f)), np.asarray(getattr(want, f))
+            assert np.max(np.abs(b)) > 0, f
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.max(np.abs(b)), err_msg=f"d/d{f}, seed {seed}")
+    for bad in (R.LoopConfig(window_sample=-1), R.LoopConfig(window_sample=2, grad_window=W)):
+        with pytest.raises(ValueError, match="window_sample"):
+            bad.validate()
+
+
 def test_parallel_windows_on_the_pallas_kernels_equal_the_compiled_plant_in_sequence():
     """configs/gpu.toml's path: parallel windows with the Pallas plant and model kernels (their own
     custom_vjp / custom_vmap inside the windows' backward batch; Pallas' interpreter here) against

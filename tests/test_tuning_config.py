@@ -65,6 +65,8 @@ def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_te
         ("[train]\ngrad_window_s = -1.0\n", "train.grad_window_s"),
         ("[train]\ngrad_window_s = 0.0001\n", "train.grad_window_s"),  # under one control period
         ("[train]\nparallel_windows = 1\n", "train.parallel_windows"),
+        ("[train]\nwindow_sample = 3\n", "train.window_sample"),  # without parallel windows
+        ("[train]\nwindow_sample = -1\ngrad_window_s = 1.0\nparallel_windows = true\n", "train.window_sample"),
         ("[train]\nfriction_smooth = -0.01\n", "train.friction_smooth"),
         ("[train]\nfriction_smooth = nan\n", "train.friction_smooth"),
     ],

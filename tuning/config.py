@@ -39,7 +39,7 @@ DEFAULTS = {
         "init": "configs/tune_init.toml", "steps": 40, "seeds": 4, "eval_seeds": 16, "learning_rate": 0.05,
         "clip_norm": 1.0, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
         "tune": list(GAIN_KEYS), "checkpoint_every": 0, "seed": 0, "grad_window_s": 0.0,
-        "parallel_windows": False, "friction_smooth": 0.0,
+        "parallel_windows": False, "friction_smooth": 0.0, "window_sample": 0,
     },
 }
 
@@ -141,6 +141,10 @@ def validate_tuning(cfg: dict) -> dict:
     t["friction_smooth"] = _number("train.friction_smooth", t["friction_smooth"], lo=0.0, hi=10.0)
     if not isinstance(t["parallel_windows"], bool):
         _fail("train.parallel_windows", f"expected true or false, got {t['parallel_windows']!r}", "write true or false")
+    t["window_sample"] = _number("train.window_sample", t["window_sample"], lo=0, integer=True)
+    if t["window_sample"] and not (t["parallel_windows"] and t["grad_window_s"] > 0):
+        _fail("train.window_sample", f"{t['window_sample']} picks windows of the parallel gradient windows, which are off",
+              "set train.grad_window_s > 0 and train.parallel_windows = true, or window_sample = 0 (every window)")
     if not isinstance(t["per_joint"], bool):
         _fail("train.per_joint", f"expected true or false, got {t['per_joint']!r}", "write true or false")
     if not (isinstance(t["tune"], list) and t["tune"] and all(k in GAIN_KEYS for k in t["tune"])):

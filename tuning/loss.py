@@ -58,7 +58,8 @@ def make_scenario(cfg: dict, mode: str | None = None, dtype: str | None = None) 
     loop = mj.LoopConfig(mode=mode, h=h, substeps=s["substeps"], disturbance_sigma=s["disturbance_sigma"],
                          checkpoint_every=t["checkpoint_every"], integrator=s["integrator"] if mode == "sampled" else "rk4",
                          unroll=s["unroll"], grad_window=int(round(t["grad_window_s"] * s["control_rate"])),
-                         parallel_windows=t["parallel_windows"], friction_smooth=t["friction_smooth"])
+                         parallel_windows=t["parallel_windows"], friction_smooth=t["friction_smooth"],
+                         window_sample=t["window_sample"])
     ref = RF.hand_to_mouth() if s["reference"] == "hand_to_mouth" else RF.sine()
     return Scenario(
         controller=mj.get_controller(s["controller"]), reference=ref, duration=s["duration"], loop=loop,

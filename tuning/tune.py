@@ -37,6 +37,8 @@ def _parse(argv):
                     help="override train.grad_window_s (truncated backpropagation: windows of S s; 0: the whole gradient)")
     ap.add_argument("--friction-smooth", type=float, metavar="W",
                     help="override train.friction_smooth (training rollouts: the plant's Coulomb sign as tanh(qd / W); 0: exact)")
+    ap.add_argument("--window-sample", type=int, metavar="M",
+                    help="override train.window_sample (parallel windows: differentiate M of them per rollout, scaled; 0: all)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt.npz")
     ap.add_argument("--no-report", action="store_true", help="skip the held-out evaluation (tests)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the CMA-ES baseline at equal rollout budget")
@@ -49,7 +51,7 @@ def load_config(args):
     cfg = load_toml(args.config)
     for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration),
                           ("scenario", "dtype", args.dtype), ("train", "grad_window_s", args.grad_window),
-                          ("train", "friction_smooth", args.friction_smooth)):
+                          ("train", "friction_smooth", args.friction_smooth), ("train", "window_sample", args.window_sample)):
         if val is not None:
             cfg.setdefault(sec, {})[key] = val
     cfg = validate_tuning(cfg)
@@ -305,6 +307,9 @@ def report_markdown(cfg, hist, evals, timing, args, baseline=None):
               f"{'RK4' if cfg['scenario']['integrator'] == 'rk4' else 'semi-implicit Euler'} x {cfg['scenario']['substeps']} per period); "
               "the continuous mode (RK4) "
               "drops saturation and backlash, which it cannot represent."]
+    if t["window_sample"] > 0:
+        lines += ["", f"Training gradients differentiated {t['window_sample']} of the parallel gradient windows per rollout, "
+                  "drawn from its key and scaled (train.window_sample): an unbiased estimate of the truncated gradient."]
     if t["friction_smooth"] > 0:
         lines += ["", f"Training rollouts smoothed the plant's Coulomb sign as tanh(qd / {t['friction_smooth']:g} rad/s) "
                   "(train.friction_smooth); every evaluation here and CMA-ES ran the exact plant."]
