@@ -102,10 +102,13 @@ def validate_tuning(cfg: dict) -> dict:
         _fail("scenario.integrator", f"{s['integrator']!r} steps the sampled mode's plant; the continuous mode has its own implicit step",
               "use mode = 'sampled', or integrator = 'rk4'")
     s["gl_block"] = _number("scenario.gl_block", s["gl_block"], lo=0, hi=4096, integer=True)
-    if s["backend"] == "fused" and (s["controller"] not in ("NCFPIDSMC", "NFSMC", "FPID") or not s["gl_block"]):
-        _fail("scenario.backend", "'fused' (the whole control period as one GPU kernel, marse_jax.pallas_loop) runs the "
-              f"fractional controllers with GL blocks; here controller = {s['controller']!r}, gl_block = {s['gl_block']}",
-              "use a fractional controller and gl_block = 2^k (e.g. 64), or backend = 'pallas'")
+    if s["backend"] == "fused":
+        from marse_jax.pallas_loop import FUSABLE  # the controllers the kernel runs
+
+        if s["controller"] not in FUSABLE or not s["gl_block"]:
+            _fail("scenario.backend", "'fused' (the whole control period as one GPU kernel, marse_jax.pallas_loop) runs the "
+                  f"controllers {sorted(FUSABLE)} with GL blocks; here controller = {s['controller']!r}, gl_block = {s['gl_block']}",
+                  "use one of them and gl_block = 2^k (e.g. 64), or backend = 'pallas'")
     s["unroll"] = _number("scenario.unroll", s["unroll"], lo=1, hi=64, integer=True)
     if s["dtype"] not in ("float64", "float32"):
         _fail("scenario.dtype", f"unknown dtype {s['dtype']!r}",
