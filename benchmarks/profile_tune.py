@@ -25,6 +25,8 @@ temporaries). Variants (each the config's scenario with one change):
                      sequential pass and the windows' recomputation); its reverse mode is the
                      Pallas plant's XLA control period;
 * ``vg_sample3``  -- ``vg`` differentiating 3 of the windows per rollout (train.window_sample = 3);
+                     ``vg_sample1``, ``vg_sample5`` the same with 1 and 5 (the time against m: the
+                     forward part and the cost per differentiated window);
 * ``forward_fused_b32``, ``vg_fused_b32`` -- the same with 32 arms per kernel program instead of
                      128 (at 1024 rollouts: 32 programs instead of 8 on a GPU of 132 SMs);
 * ``vg_bgains``   -- ``vg`` with the gains handed to the vmapped rollouts as a batched argument
@@ -66,7 +68,9 @@ CHANGES = {
     "vg_fused": ({}, True),
     "forward_fused_b32": ({"grad_window_s": 0.0}, False),
     "vg_fused_b32": ({}, True),
+    "vg_sample1": ({"window_sample": 1, "parallel_windows": True}, True),
     "vg_sample3": ({"window_sample": 3, "parallel_windows": True}, True),
+    "vg_sample5": ({"window_sample": 5, "parallel_windows": True}, True),
 }
 SCENARIO = {k: {"backend": "fused"} for k in CHANGES if "fused" in k}  # variants that also change the scenario's fields
 FUSED_BLOCK = {"forward_fused_b32": 32, "vg_fused_b32": 32}  # arms per program of the fused kernel (default pallas_loop.BLOCK)
