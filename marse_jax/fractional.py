@@ -227,7 +227,9 @@ class GLBlocks(NamedTuple):
     # a step reads its n numbers together -- one 16-byte piece per component, not n strided numbers)
     count: jax.Array  # () int32: samples pushed so far
     spec: jax.Array  # S' + (n, P, b+1) complex (or packed S' + (n, P, 2, b)), constant: rfft of each order's weight segments
-    near: jax.Array  # S' + (n, 2b-1), constant: near[..., m] = h^-mu w_{m-b+1} for m-b+1 >= 1, else 0
+    near: jax.Array  # S' + (n, 2b-1), constant, held (stop_gradient): near[..., m] = h^-mu w_{m-b+1} for m-b+1 >= 1, else 0
+    orders: jax.Array  # S' + (n,), constant: the orders; the near part's derivative in them goes through ``dnear``
+    dnear: jax.Array  # S' + (n, 2b-1), constant, held: d near / d order (row by row)
 
 
 def gl_block_partitions(L: int, b: int) -> int:
@@ -248,8 +250,7 @@ def gl_block_init(shape, orders, h, L: int, b: int, dtype=jnp.float64, packed: b
     w = jnp.concatenate([w, jnp.zeros(w.shape[:-1] + ((P + 2) * b,), dtype)], -1)  # lags >= L weigh 0
     seg = (jnp.arange(P)[:, None]) * b + 1 + jnp.arange(2 * b - 1)[None, :]  # (P, 2b-1): lags of block p = 1..P
     spec = jnp.fft.rfft(w[..., seg], n=2 * b, axis=-1)  # S' + (n, P, b+1)
-    lag = jnp.arange(2 * b - 1) - (b - 1)
-    near = jnp.where(lag >= 1, w[..., jnp.clip(lag, 0, None)], 0.0)  # S' + (n, 2b-1)
+    near, dnear = _near_tables(orders, h, L, b, dtype)
     n = orders.shape[-1]
     S = tuple(shape)
     if packed:
@@ -263,7 +264,24 @@ def gl_block_init(shape, orders, h, L: int, b: int, dtype=jnp.float64, packed: b
         count=jnp.zeros((), jnp.int32),
         spec=spec,
         near=near,
+        orders=orders,
+        dnear=dnear,
     )
+
+
+def _near_tables(orders, h, L: int, b: int, dtype):
+    """(near, dnear) of :class:`GLBlocks`, both held (``stop_gradient``): near[..., m] = h^-mu
+    w_{m-b+1}(mu) for lags m-b+1 = 1 .. b-1 below L, else 0 (S' + (n, 2b-1)), and its derivative
+    in the order, row by row (row j depends on order j only: one jvp with unit tangents)."""
+    lag = jnp.arange(2 * b - 1) - (b - 1)
+    ok = (lag >= 1) & (lag < L)
+
+    def near(o):
+        w = gl_weights(o, b, dtype=dtype) * jnp.asarray(h, dtype) ** (-o[..., None])  # lags 0 .. b-1
+        return jnp.where(ok, w[..., jnp.clip(lag, 0, b - 1)], 0.0)
+
+    t, dt = jax.jvp(near, (orders,), (jnp.ones_like(orders),))
+    return jax.lax.stop_gradient(t), jax.lax.stop_gradient(dt)
 
 
 def gl_block_past(state: GLBlocks):
@@ -271,11 +289,52 @@ def gl_block_past(state: GLBlocks):
     :func:`gl_stream_past`, the newest sample's term left out."""
     b = state.rbuf.shape[-1]
     i = state.count % b
-    near = jax.lax.dynamic_slice_in_dim(state.near, i, b, axis=-1)  # S' + (n, b): lag i - position
     far = jax.lax.dynamic_index_in_dim(state.far, i, axis=-2, keepdims=False)
+    return far + _near_part(state.rbuf, i, state.orders, state.near, state.dnear)
+
+
+def _near_slices(i, near, dnear, b: int):
+    """The near weights aligned with position i of the block, S' + (n, b): lag i - position."""
+    return (jax.lax.dynamic_slice_in_dim(near, i, b, axis=-1), jax.lax.dynamic_slice_in_dim(dnear, i, b, axis=-1))
+
+
+def _near_dot(coeff, rbuf):
     # a dot, not a multiply-and-sum: on an H200 (benchmarks/profile.py, batch 4096 / 65 536) the sum
     # became two reduce kernels per step and the loop 13 % / 29 % slower than with the dot's GEMM kernel
-    return far + _einsum("...nb,...b->...n", near, state.rbuf)
+    return _einsum("...nb,...b->...n", coeff, rbuf)
+
+
+@jax.custom_vjp
+def _near_part(rbuf, i, orders, near, dnear):
+    """The part of :func:`gl_block_past` inside the block, sum_b near[..., n, i + b] rbuf[..., b]
+    (S + (n,)), with a reverse rule that keeps reverse mode cheap inside a ``lax.scan`` (the same
+    idea as :func:`gl_past`): the cotangent of the block's samples is g . near (one pass over the
+    b weights) and that of each order g_n sum_b dnear rbuf, a number computed in the forward pass.
+    Plain autodiff instead accumulates an S' x n x (2b-1) cotangent of the table every step, per
+    rollout under vmap: for gpu.toml's windows (10 x 1024 rollouts, 7 x 4 x 127 weights) 0.29 GB
+    written and read at each of their 1 024 steps. ``near``/``dnear`` get no cotangent."""
+    return _near_dot(_near_slices(i, near, dnear, rbuf.shape[-1])[0], rbuf)
+
+
+def _near_part_fwd(rbuf, i, orders, near, dnear):
+    coeff, dcoeff = _near_slices(i, near, dnear, rbuf.shape[-1])
+    return _near_dot(coeff, rbuf), (i, _near_dot(dcoeff, rbuf), orders, near)
+
+
+def _near_part_bwd(res, g):
+    i, dy, orders, near = res
+    b = (near.shape[-1] + 1) // 2
+    coeff = jax.lax.dynamic_slice_in_dim(near, i, b, axis=-1)
+    ct_rbuf = _einsum("...n,...nb->...b", g, coeff)
+    ct_orders = g * dy  # S + (n,): summed down to the orders' shape S' where they broadcast
+    lead = ct_orders.ndim - orders.ndim
+    ct_orders = jnp.sum(ct_orders, axis=tuple(range(lead))) if lead else ct_orders
+    ct_orders = jnp.sum(ct_orders, axis=tuple(a for a in range(orders.ndim) if orders.shape[a] == 1 and ct_orders.shape[a] != 1),
+                        keepdims=True)
+    return ct_rbuf, None, ct_orders, None, None
+
+
+_near_part.defvjp(_near_part_fwd, _near_part_bwd)
 
 
 def gl_block_push(state: GLBlocks, x) -> GLBlocks:

@@ -349,7 +349,7 @@ def control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd,
         elif nk is None:
             xs.append(_pack(_operands(nominal, dt)).astype(dt))
         q1, v1, y1, integ1, u, s, rbuf1 = op(*xs)
-        gl1 = GLBlocks(rbuf1.reshape(gl.rbuf.shape), gl.fdl, gl.far, gl.count + 1, gl.spec, gl.near)
+        gl1 = gl._replace(rbuf=rbuf1.reshape(gl.rbuf.shape), count=gl.count + 1)
         return q1, v1, y1, st._replace(gl=gl1, integral=integ1), u, s
 
     def period(*a):  # the backward pass: the control period in XLA with the plant and model terms as the

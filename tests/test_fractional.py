@@ -158,6 +158,48 @@ def test_gl_past_reverse_rule_equals_autodiff():
     np.testing.assert_allclose(g_custom, g_auto, rtol=1e-9, atol=1e-12 * float(jnp.abs(g_auto).max()))
 
 
+
+@pytest.mark.parametrize("b", [16, 64])
+def test_gl_blocks_reverse_mode_equals_ring_buffer_autodiff(b):
+    # GLBlocks' near part has a custom VJP (order derivative through dnear, no table cotangent);
+    # value and gradient in the orders and in the input of a closed-loop scan (the pushed samples
+    # depend on the outputs, so cotangents chain across steps and blocks) against plain autodiff of
+    # the ring-buffer sum (gl_stream_past, its table built from the orders): another algorithm.
+    # Under vmap over inputs with the orders shared, as the loop runs it (their cotangent summed).
+    rng = np.random.default_rng(6)
+    h, L, n = 1e-3, 100, 200
+    x = jnp.asarray(rng.normal(size=(3, n, 7)))
+    orders0 = jnp.asarray(rng.uniform(-1.5, 2.5, size=(7, 4)))
+
+    def run(orders, scale, blocks):
+        def one(xr):
+            if blocks:
+                s0 = fr.gl_block_init((7,), orders, h, L, b)
+            else:
+                table = jax.vmap(jax.vmap(lambda o: fr.gl_stream_table(o, h, L, newest=False)[0]))(orders)
+                s0 = fr.gl_stream_init((7,), L)
+
+            def body(s, xk):
+                y = fr.gl_block_past(s) if blocks else fr.gl_stream_past(s, table)
+                e = scale * xk + 1e-4 * jnp.tanh(y).sum(-1)
+                if not blocks:
+                    return fr.GLStream(fr.gl_stream_push(s.history, s.count, e), s.count + 1), y
+                s = fr.gl_block_push(s, e)
+                s = jax.lax.cond(s.count % b == 0, fr.gl_block_flush, lambda t: t, s)
+                return s, y
+
+            _, ys = jax.lax.scan(body, s0, xr)
+            return jnp.sum(jnp.sin(1e-3 * ys))
+
+        return jnp.sum(jax.vmap(one)(x))
+
+    np.testing.assert_allclose(run(orders0, 1.0, True), run(orders0, 1.0, False), rtol=1e-10)
+    g_blocks = jax.grad(run, (0, 1))(orders0, 1.0, True)
+    g_ring = jax.grad(run, (0, 1))(orders0, 1.0, False)
+    for a, r in zip(g_blocks, g_ring):
+        np.testing.assert_allclose(a, r, rtol=1e-8, atol=1e-10 * float(jnp.abs(r).max()))
+
+
 @pytest.mark.parametrize("block", [8, 50, 200])
 def test_blocked_equals_direct(block):
     rng = np.random.default_rng(3)
