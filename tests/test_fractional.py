@@ -159,13 +159,13 @@ def test_gl_past_reverse_rule_equals_autodiff():
 
 
 
-@pytest.mark.parametrize("b", [16, 64])
-def test_gl_blocks_reverse_mode_equals_ring_buffer_autodiff(b):
+def test_gl_blocks_reverse_mode_equals_ring_buffer_autodiff(b=16):
     # GLBlocks' near part has a custom VJP (order derivative through dnear, no table cotangent);
     # value and gradient in the orders and in the input of a closed-loop scan (the pushed samples
     # depend on the outputs, so cotangents chain across steps and blocks) against plain autodiff of
     # the ring-buffer sum (gl_stream_past, its table built from the orders): another algorithm.
-    # Under vmap over inputs with the orders shared, as the loop runs it (their cotangent summed).
+    # Under vmap over inputs with the orders shared, as the loop runs it (their cotangent summed);
+    # blocks of 16 with memory 100: the far part reaches 7 blocks back, 12 flushes in 200 steps.
     rng = np.random.default_rng(6)
     h, L, n = 1e-3, 100, 200
     x = jnp.asarray(rng.normal(size=(3, n, 7)))

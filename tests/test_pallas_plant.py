@@ -49,7 +49,11 @@ def test_equation_of_motion_and_inverse_dynamics_match_mujoco():
         np.testing.assert_allclose(tau_id[k], M @ acc[k] + bias, rtol=0, atol=1e-10, err_msg=f"state {k}")
 
 
-@pytest.mark.parametrize("method,smooth", [("euler", 0.05), pytest.param("rk4", 0.0, marks=pytest.mark.slow)])  # (rk4: ~25 s)
+# slow (euler ~40-55 s, rk4 ~25 s on a 2-core CPU): in the default suite the kernels are held to the XLA
+# step and its gradient by tests/test_draws.py (family form) and to the compiled plant by test_control's
+# parallel-windows test on the Pallas kernels
+@pytest.mark.slow
+@pytest.mark.parametrize("method,smooth", [("euler", 0.05), ("rk4", 0.0)])
 def test_equals_the_xla_step(method, smooth, monkeypatch):
     """Batches that are no multiple of the kernel's block (70 arms in blocks of 32), nested vmaps
     (one axis each, the torque shared by one of them), one arm unbatched."""
