@@ -1,5 +1,6 @@
 # Issue 5's GPU target, attempt 18: configs/gpu.toml's tuning step after the GL blocks' near-part
-# reverse rule, against the code before it (carried as $OLD, e.g. `git archive <rev>` into .old_base),
+# reverse rule, against the code before it (carried as $OLD: `mkdir .old_base && git archive 8dee898 |
+# tar -x -C .old_base`, run with carry [".wheels", ".old_base"]),
 # same card, same call. profile_tune: in $OLD the sequential forward pass and value_and_grad; here
 # the same, value_and_grad with 3 and 1 of the 10 windows (train.window_sample), a kernel trace of
 # value_and_grad; then the whole 100-step tuning run (float64, --window-sample $M if set).

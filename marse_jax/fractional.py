@@ -219,6 +219,10 @@ class GLBlocks(NamedTuple):
     The spectra are complex, or *packed* as real (..., 2, b) arrays (``gl_block_init(packed=True)``,
     :func:`marse_jax.pallas_gl.pack`): then the flush's multiply-and-sum runs as one Pallas kernel
     (:func:`marse_jax.pallas_gl.mulsum`), the GPU form; the storage tells which.
+
+    Reverse mode: the near weights are held constant and their derivative in the order rides
+    beside them (``orders``, ``dnear``; :func:`_near_part`), so inside a scan a step gives the
+    orders one number each, not a cotangent of the whole table.
     """
 
     rbuf: jax.Array  # S + (b,): this block's samples, newest-first: rbuf[..., b-1-i] holds position i
