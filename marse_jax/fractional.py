@@ -297,9 +297,10 @@ def gl_block_past(state: GLBlocks):
     return far + _near_part(state.rbuf, i, state.orders, state.near, state.dnear)
 
 
-def _near_slices(i, near, dnear, b: int):
-    """The near weights aligned with position i of the block, S' + (n, b): lag i - position."""
-    return (jax.lax.dynamic_slice_in_dim(near, i, b, axis=-1), jax.lax.dynamic_slice_in_dim(dnear, i, b, axis=-1))
+def _near_slice(table, i, b: int):
+    """The near weights (or their derivative) aligned with position i of the block, S' + (n, b):
+    lag i - position."""
+    return jax.lax.dynamic_slice_in_dim(table, i, b, axis=-1)
 
 
 def _near_dot(coeff, rbuf):
@@ -317,19 +318,17 @@ def _near_part(rbuf, i, orders, near, dnear):
     Plain autodiff instead accumulates an S' x n x (2b-1) cotangent of the table every step, per
     rollout under vmap: for gpu.toml's windows (10 x 1024 rollouts, 7 x 4 x 127 weights) 0.29 GB
     written and read at each of their 1 024 steps. ``near``/``dnear`` get no cotangent."""
-    return _near_dot(_near_slices(i, near, dnear, rbuf.shape[-1])[0], rbuf)
+    return _near_dot(_near_slice(near, i, rbuf.shape[-1]), rbuf)
 
 
 def _near_part_fwd(rbuf, i, orders, near, dnear):
-    coeff, dcoeff = _near_slices(i, near, dnear, rbuf.shape[-1])
-    return _near_dot(coeff, rbuf), (i, _near_dot(dcoeff, rbuf), orders, near)
+    b = rbuf.shape[-1]
+    return _near_dot(_near_slice(near, i, b), rbuf), (i, _near_dot(_near_slice(dnear, i, b), rbuf), orders, near)
 
 
 def _near_part_bwd(res, g):
     i, dy, orders, near = res
-    b = (near.shape[-1] + 1) // 2
-    coeff = jax.lax.dynamic_slice_in_dim(near, i, b, axis=-1)
-    ct_rbuf = _einsum("...n,...nb->...b", g, coeff)
+    ct_rbuf = _einsum("...n,...nb->...b", g, _near_slice(near, i, (near.shape[-1] + 1) // 2))
     ct_orders = g * dy  # S + (n,): summed down to the orders' shape S' where they broadcast
     lead = ct_orders.ndim - orders.ndim
     ct_orders = jnp.sum(ct_orders, axis=tuple(range(lead))) if lead else ct_orders
