@@ -15,8 +15,11 @@ $(VENV)/.installed: pyproject.toml
 main: $(VENV)/.installed
 	$(VENV)/bin/marse-tune
 
+# Two pytest workers: a test's time is mostly XLA compiling on one core (~110 % CPU), so two workers
+# use both of CI's cores. TEST_WORKERS=0 runs in one process.
+TEST_WORKERS ?= 2
 test: $(VENV)/.installed
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist worksteal --durations=25
 
 test-slow: $(VENV)/.installed
 	$(PY) -m pytest -m slow

@@ -71,24 +71,36 @@ def test_mass_matrix_symmetric_positive_definite(with_person):
     assert eig_min > 1e-6, f"M(q) not positive definite: smallest eigenvalue {eig_min:.3e}"
 
 
-def _coriolis_matrix(p, q, qd):
-    """C(q, qd) from Christoffel symbols of M (Lagrangian mechanics, independent of RNEA)."""
-    dM = jax.jacfwd(mj.mass_matrix, argnums=1)(p, q)  # dM[i, j, k] = dM_ij / dq_k
-    gamma = 0.5 * (dM + jnp.transpose(dM, (0, 2, 1)) - jnp.transpose(dM, (2, 0, 1)))
-    return jnp.einsum("ijk,k->ij", gamma, qd)
+def _mass_matrix_derivatives(p, qs, h=1e-3):
+    """dM[n, i, j, k] = dM_ij / dq_k at each qs[n], by the fourth-order central difference (error
+    ~h^4 |M^(5)| + eps / h, ~1e-12 here): one vmapped program of M, not its compiled derivative
+    (jacfwd of the unrolled M took ~20 s to compile on a 2-core CPU)."""
+    n = len(qs)
+    e = np.eye(7)
+    steps = np.array([2, 1, -1, -2])
+    pts = qs[:, None, None, :] + h * steps[None, :, None, None] * e[None, None, :, :]  # (n, 4, 7, 7)
+    M = np.asarray(jax.jit(jax.vmap(mj.mass_matrix, (None, 0)))(p, jnp.asarray(pts.reshape(-1, 7))))
+    M = M.reshape(n, 4, 7, 7, 7)  # (n, step, k, i, j)
+    dM = (-M[:, 0] + 8 * M[:, 1] - 8 * M[:, 2] + M[:, 3]) / (12 * h)  # (n, k, i, j)
+    return np.transpose(dM, (0, 2, 3, 1))
 
 
 def test_coriolis_from_christoffel_and_skew_symmetry():
+    """C(q, qd) from the Christoffel symbols of M (Lagrangian mechanics, independent of the
+    Newton-Euler recursion): C qd equals bias - gravity, and Mdot - 2C is skew (which, C being from
+    M's derivatives, makes it a check of M's symmetry along the motion)."""
     p = _params(True)
     qs, qds = _states(20, seed=4)
-    for q, qd in zip(qs, qds):
-        q, qd = jnp.asarray(q), jnp.asarray(qd)
-        C = _coriolis_matrix(p, q, qd)
-        Cqd_rnea = mj.bias_forces(p, q, qd) - mj.gravity_torques(p, q)
-        np.testing.assert_allclose(C @ qd, Cqd_rnea, atol=1e-10, err_msg="C(q,qd) qd vs Newton-Euler")
-        Mdot = jax.jvp(lambda x: mj.mass_matrix(p, x), (q,), (qd,))[1]
-        S = Mdot - 2 * C
-        assert np.abs(S + S.T).max() < 1e-10, "Mdot - 2C is not skew-symmetric"
+    dM = _mass_matrix_derivatives(p, qs)
+    gamma = 0.5 * (dM + np.transpose(dM, (0, 1, 3, 2)) - np.transpose(dM, (0, 3, 1, 2)))
+    C = np.einsum("nijk,nk->nij", gamma, qds)
+    Mdot = np.einsum("nijk,nk->nij", dM, qds)
+    bias = jax.jit(jax.vmap(lambda q, qd: mj.bias_forces(p, q, qd) - mj.gravity_torques(p, q)))
+    Cqd_rnea = np.asarray(bias(jnp.asarray(qs), jnp.asarray(qds)))
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", C, qds), Cqd_rnea, atol=1e-10,
+                               err_msg="C(q,qd) qd vs Newton-Euler")
+    S = Mdot - 2 * C
+    assert np.abs(S + np.swapaxes(S, 1, 2)).max() < 1e-10, "Mdot - 2C is not skew-symmetric"
 
 
 def test_gravity_is_gradient_of_potential():

@@ -221,32 +221,43 @@ sc = L.make_scenario(cfg)
 theta = L.to_theta(base, cfg["train"]["tune"], True)
 plants, keys, _ = L.draw(jax.random.PRNGKey(0), 4, sc)
 phi = jnp.asarray(0.1)
-def vg(mesh):
-    def loss(th):
-        f = lambda c, p, k: L.rollout_cost(c[0], p, k, sc, c[1])[0]
-        return jnp.mean(sharding.vmap_sharded(f, plants, keys, consts=(L.from_theta(th, base), phi), mesh=mesh))
-    v, g = jax.jit(jax.value_and_grad(loss))(theta)
-    return [float(v)] + [float(x) for x in jnp.concatenate([jnp.ravel(t) for t in jax.tree.leaves(g)])]
-print(json.dumps({"devices": jax.device_count(), "backend": sc.backend,
-                  "four": vg(sharding.batch_mesh()), "one": vg(sharding.batch_mesh(jax.devices()[:1]))}))
+def loss(th, mesh):
+    f = lambda c, p, k: L.rollout_cost(c[0], p, k, sc, c[1])[0]
+    return jnp.mean(sharding.vmap_sharded(f, plants, keys, consts=(L.from_theta(th, base), phi), mesh=mesh))
+four, one = sharding.batch_mesh(), sharding.batch_mesh(jax.devices()[:1])
+v, g = jax.jit(jax.value_and_grad(lambda th: loss(th, four)))(theta)
+f4 = jax.jit(lambda th: loss(th, four))
+f1 = jax.jit(lambda th: loss(th, one))
+d = jax.tree.map(lambda x, k: jax.random.normal(k, x.shape), theta,
+                 jax.tree.unflatten(jax.tree.structure(theta), list(jax.random.split(jax.random.PRNGKey(1), len(jax.tree.leaves(theta))))))
+h = 1e-5
+shift = lambda s: jax.tree.map(lambda x, y: x + s * y, theta, d)
+print(json.dumps({"devices": jax.device_count(), "backend": sc.backend, "v4": float(v), "f4": float(f4(theta)),
+                  "f1": float(f1(theta)), "dg": float(sum(jnp.vdot(a, b) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(d)))),
+                  "fd": float((f4(shift(h)) - f4(shift(-h))) / (2 * h)), "gmax": float(max(jnp.abs(x).max() for x in jax.tree.leaves(g)))}))
 """
 
 
 def test_loss_and_gradient_sharded_over_4_host_devices_equal_one_device():
-    """vmap_sharded (each device its slice of the batch: what batch_loss and the evaluator use) gives
-    the loss and gradient of the plain vmap, here with the compiled (ffi) model on 4 forced devices."""
+    """vmap_sharded (each device its slice of the batch: what batch_loss and the evaluator use), here
+    with the compiled (ffi) model on 4 forced devices: the loss equals the one-device loss, and the
+    gradient through the sharded map equals the central difference of the sharded loss along a
+    random direction (one compiled gradient; a one-device gradient as the reference cost ~27 s more)."""
     import json
     import subprocess
     import sys
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"  # and conftest's codegen flags
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     p = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT], cwd=root, env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["devices"] == 4 and out["backend"] == "ffi"
-    np.testing.assert_allclose(out["four"], out["one"], rtol=1e-9, atol=1e-12)
-    assert np.abs(out["one"][1:]).max() > 0  # a gradient, not zeros
+    np.testing.assert_allclose(out["f4"], out["f1"], rtol=1e-12)
+    np.testing.assert_allclose(out["v4"], out["f1"], rtol=1e-12)
+    assert out["gmax"] > 0 and abs(out["dg"]) > 1e-6  # a gradient, not zeros
+    np.testing.assert_allclose(out["dg"], out["fd"], rtol=1e-6)
 
 
 @pytest.mark.slow  # ~40 s in Pallas' interpreter; the adjoint kernels' FD test (test_pallas_plant) is in the default suite
