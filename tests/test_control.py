@@ -412,6 +412,7 @@ def test_window_sample_is_the_picked_windows_gradients_scaled():
             bad.validate()
 
 
+@pytest.mark.slow  # ~40-70 s; the default suite holds the windows (ffi) and the kernels and their gradients (test_draws, test_pallas_plant) apart
 def test_parallel_windows_on_the_pallas_kernels_equal_the_compiled_plant_in_sequence():
     """configs/gpu.toml's path: parallel windows with the Pallas plant and model kernels (their own
     custom_vjp / custom_vmap inside the windows' backward batch; Pallas' interpreter here) against

@@ -28,7 +28,7 @@ def _pair(name, gains, cfg, ref, duration=1.0, plant=PLANT):
 
 
 @pytest.mark.parametrize("name, gains, ref", [
-    ("CTPD", CT_GAINS, RF.hand_to_mouth()),
+    pytest.param("CTPD", CT_GAINS, RF.hand_to_mouth(), marks=pytest.mark.slow),  # (~20-45 s; the plant agreement is the NCFPIDSMC case's too)
     ("NCFPIDSMC", C.paper_gains(), RF.sine()),
 ])
 def test_continuous_loop_agrees_on_both_backends(name, gains, ref):

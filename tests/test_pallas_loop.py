@@ -79,6 +79,7 @@ def test_fused_with_traced_parameters_gains_and_orders():
     assert float(jnp.max(jnp.abs(a.q[0] - a.q[2]))) > 1e-4  # the draws changed the loop
 
 
+@pytest.mark.slow  # ~35-70 s; the kernels' family form is held to the XLA step in the default suite (test_draws)
 def test_fused_with_drawn_families(monkeypatch):
     """Tuning's and Monte-Carlo's draws (marse_jax.draws.Drawn: the family compiled in, z per arm
     the only operands): plant in (body mass, friction scale) and nominal model in its mass error,
