@@ -22,7 +22,7 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -n $(TEST_WORKERS) --dist worksteal --durations=25
 
 test-slow: $(VENV)/.installed
-	$(PY) -m pytest -m slow
+	$(PY) -m pytest -m slow -n $(TEST_WORKERS) --dist worksteal --durations=25
 
 demo: $(VENV)/.installed
 	$(VENV)/bin/marse-demo --out results/demo

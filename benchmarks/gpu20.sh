@@ -6,6 +6,6 @@ TAIL_DEFAULT=60; source benchmarks/gpu_common.sh
 export PYTHONUNBUFFERED=1
 tune() { python -m tuning.tune --config configs/gpu.toml --out /tmp/gpu_tuned.toml ${M:+--window-sample $M} --no-baseline --no-report > $OUT/tune_gpu20${M:+_sample$M}_f64.log 2>&1; echo "rc=$?"; grep -v "Warning\|ArmParams\|warp" $OUT/tune_gpu20${M:+_sample$M}_f64.log | grep -E "step +(0|1|2|50|99)/|wrote|rc=|rror" ; }
 export -f tune
-unset M; TAIL=20 t ${L1:-190} bash -c tune
-export M=3; TAIL=20 t ${L2:-170} bash -c tune
+unset M; [ "${L1:-190}" != 0 ] && TAIL=20 t ${L1:-190} bash -c tune
+export M=3; [ "${L2:-170}" != 0 ] && TAIL=20 t ${L2:-170} bash -c tune
 true
