@@ -210,6 +210,7 @@ def test_cli_interrupted_and_resumed_writes_the_uninterrupted_gains(tmp_path, mo
 
 _SHARDED_SCRIPT = r"""
 import jax, jax.numpy as jnp, json
+from jax.flatten_util import ravel_pytree
 jax.config.update("jax_enable_x64", True)
 import marse_jax as mj
 from marse_jax import sharding
@@ -228,13 +229,12 @@ four, one = sharding.batch_mesh(), sharding.batch_mesh(jax.devices()[:1])
 v, g = jax.jit(jax.value_and_grad(lambda th: loss(th, four)))(theta)
 f4 = jax.jit(lambda th: loss(th, four))
 f1 = jax.jit(lambda th: loss(th, one))
-d = jax.tree.map(lambda x, k: jax.random.normal(k, x.shape), theta,
-                 jax.tree.unflatten(jax.tree.structure(theta), list(jax.random.split(jax.random.PRNGKey(1), len(jax.tree.leaves(theta))))))
+flat, unflat = ravel_pytree(theta)
+d = jax.random.normal(jax.random.PRNGKey(1), flat.shape)  # a random direction in every tuned parameter
 h = 1e-5
-shift = lambda s: jax.tree.map(lambda x, y: x + s * y, theta, d)
 print(json.dumps({"devices": jax.device_count(), "backend": sc.backend, "v4": float(v), "f4": float(f4(theta)),
-                  "f1": float(f1(theta)), "dg": float(sum(jnp.vdot(a, b) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(d)))),
-                  "fd": float((f4(shift(h)) - f4(shift(-h))) / (2 * h)), "gmax": float(max(jnp.abs(x).max() for x in jax.tree.leaves(g)))}))
+                  "f1": float(f1(theta)), "dg": float(ravel_pytree(g)[0] @ d), "gmax": float(jnp.abs(ravel_pytree(g)[0]).max()),
+                  "fd": float((f4(unflat(flat + h * d)) - f4(unflat(flat - h * d))) / (2 * h))}))
 """
 
 
