@@ -7,8 +7,9 @@ Newton-Euler, M(q) by the composite-rigid-body algorithm and a Cholesky solve. I
 ``custom_call`` inside the jitted graph, so it composes with ``jit``, ``vmap`` (any operand may be
 batched, parameters included) and ``lax.scan``. Reverse mode is compiled too: the adjoint of the
 step with respect to q, qd, tau and external (``step_vjp`` in the C++); the parameters' cotangent
-comes from the XLA step's VJP (:func:`marse_jax.plant.step`), which JAX leaves out when the
-parameters are not differentiated.
+comes from the XLA step's VJP (:func:`marse_jax.plant.step`), traced only when the parameters are
+differentiated (``symbolic_zeros``: a plant draw in tuning is not, and its gradient's trace then
+holds no XLA dynamics).
 
 Why: XLA:CPU compiles our scalar dynamics into ~50 fusions per forward-dynamics evaluation and
 duplicates shared subexpressions into each, so the XLA RK4 step costs ~12 us on one core where
@@ -34,6 +35,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero, custom_vjp_primal_tree_values
 
 from . import plant
 from .params import N_JOINTS, ArmParams
@@ -152,23 +154,47 @@ def _step(params, q, qd, tau, ext, h, method, smooth):
     return _call(params, q, qd, tau, ext, h, method, smooth)
 
 
+def _values(*args):
+    """The values of custom_vjp primals (symbolic_zeros=True), and whether any leaf of the first
+    one is differentiated."""
+    vals = custom_vjp_primal_tree_values(args)
+    return vals, any(x.perturbed for x in jax.tree.leaves(args[0], is_leaf=lambda x: isinstance(x, CustomVJPPrimal)))
+
+
+def _residuals(with_params, *res):
+    """The residuals, their length telling the backward pass whether the parameters are
+    differentiated (a trailing None: no leaf, so nothing traced). They are not in tuning and
+    Monte-Carlo runs (the plant draws are inputs), and the backward pass then traces no XLA VJP."""
+    return (*res, None) if with_params else res
+
+
+def _dense(g):
+    return jnp.zeros(g.shape, g.dtype) if isinstance(g, SymbolicZero) else g
+
+
 def _step_fwd(params, q, qd, tau, ext, h, method, smooth):
-    return _call(params, q, qd, tau, ext, h, method, smooth), (params, q, qd, tau, ext)
+    (params, q, qd, tau, ext), with_params = _values(params, q, qd, tau, ext)
+    return _call(params, q, qd, tau, ext, h, method, smooth), _residuals(with_params, params, q, qd, tau, ext)
 
 
 def _step_bwd(h, method, smooth, res, g):
     # (q, qd, tau, external): the step's adjoint in C++ (step_vjp in plant_step.cc: the RK4 / Euler
     # stages swept back, each acceleration by the implicit-function form with the Newton-Euler
-    # recursion's adjoint). The parameters: the XLA step's VJP -- when the parameters are not
-    # differentiated (the rollouts of tuning and Monte-Carlo runs), JAX drops that computation.
-    params, q, qd, tau, ext = res
+    # recursion's adjoint). The parameters, when differentiated: the XLA step's VJP. Tracing it
+    # (RK4 over the scalar Newton-Euler graph) took ~12 s of each tuning gradient's trace even
+    # where XLA then dropped it, hence _residuals.
+    params, q, qd, tau, ext = res[:5]
+    with_params = len(res) == 6
+    g = tuple(_dense(x) for x in g)
     qb, qdb, tnb = _call_vjp(params, q, qd, tau, ext, g[0], g[1], h, method, smooth)
-    _, vjp = jax.vjp(lambda p: plant.step(p, q, qd, tau, h, method, ext, smooth), params)
-    (pb,) = vjp(g)
+    pb = None
+    if with_params:
+        _, vjp = jax.vjp(lambda p: plant.step(p, q, qd, tau, h, method, ext, smooth), params)
+        (pb,) = vjp(g)
     return pb, qb, qdb, tnb, -tnb
 
 
-_step.defvjp(_step_fwd, _step_bwd)
+_step.defvjp(_step_fwd, _step_bwd, symbolic_zeros=True)
 
 
 def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_smooth=0.0):
@@ -208,23 +234,28 @@ def _id_call(params, q, qd, qdd):
 
 
 def _id_fwd(params, q, qd, qdd):
-    return _id_call(params, q, qd, qdd), (params, q, qd, qdd)
+    (params, q, qd, qdd), with_params = _values(params, q, qd, qdd)
+    return _id_call(params, q, qd, qdd), _residuals(with_params, params, q, qd, qdd)
 
 
 def _id_bwd(res, g):
-    # (q, qd, qdd): the Newton-Euler adjoint in C++; the parameters: the XLA VJP (dropped when unused)
-    params, q, qd, qdd = res
+    # (q, qd, qdd): the Newton-Euler adjoint in C++; the parameters, when differentiated: the XLA VJP
+    params, q, qd, qdd = res[:4]
+    with_params = len(res) == 5
     dt = q.dtype
+    g = jnp.asarray(_dense(g), dt)
     out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 3
-    qb, qdb, qddb = jax.ffi.ffi_call(_ID_VJP_TARGETS[dt], out, vmap_method="expand_dims")(
-        pack_params(params, dt), q, qd, qdd, jnp.asarray(g, dt))
-    from .dynamics import inverse_dynamics as xla_id
+    qb, qdb, qddb = jax.ffi.ffi_call(_ID_VJP_TARGETS[dt], out, vmap_method="expand_dims")(pack_params(params, dt), q, qd, qdd, g)
+    pb = None
+    if with_params:
+        from .dynamics import inverse_dynamics as xla_id
 
-    _, vjp = jax.vjp(lambda p: xla_id(p, q, qd, qdd), params)
-    return vjp(g)[0], qb, qdb, qddb
+        _, vjp = jax.vjp(lambda p: xla_id(p, q, qd, qdd), params)
+        (pb,) = vjp(g)
+    return pb, qb, qdb, qddb
 
 
-_inverse_dynamics.defvjp(_id_fwd, _id_bwd)
+_inverse_dynamics.defvjp(_id_fwd, _id_bwd, symbolic_zeros=True)
 
 
 def inverse_dynamics(params: ArmParams, q, qd, qdd):

@@ -54,15 +54,20 @@ def run_mode(mode: str, duration: float, log=print, backend="native"):
 
         return build(plant, cfg.h / cfg.substeps if cfg.mode == "sampled" else cfg.h, cfg.integrator)
 
+    # One compiled rollout per controller for both cases: the disturbance level is a traced scale
+    # of E(t) = sigma * randn (eq 38), 0 for the undisturbed case (E = 0 exactly: the same numbers
+    # as a loop compiled without the disturbance).
+    sigma_max = max(s for _, s in CASES)
+    cfg = mj.LoopConfig(mode=mode, h=1e-3 if mode == "continuous" else 1.0 / CONTROL_RATE_HZ,
+                        substeps=PLANT_SUBSTEPS, disturbance_sigma=sigma_max)
     for name in CONTROLLER_NAMES:
         ctrl = mj.get_controller(name)
+        f = jax.jit(lambda pl, nom, g, key, scale: mj.rollout(pl, nom, ctrl, g, ref, duration, key, cfg=cfg, backend=backend,
+                                                             mjx_model=mjx_model(cfg) if backend == "mjx" else None,
+                                                             disturbance_scale=scale))
         for case, sigma in CASES:
-            cfg = mj.LoopConfig(mode=mode, h=1e-3 if mode == "continuous" else 1.0 / CONTROL_RATE_HZ,
-                                substeps=PLANT_SUBSTEPS, disturbance_sigma=sigma)
             t0 = time.perf_counter()
-            f = jax.jit(lambda pl, nom, g, key: mj.rollout(pl, nom, ctrl, g, ref, duration, key, cfg=cfg, backend=backend,
-                                                          mjx_model=mjx_model(cfg) if backend == "mjx" else None))
-            tr = jax.tree.map(np.asarray, f(plant, nominal, gains, jax.random.PRNGKey(SEED)))
+            tr = jax.tree.map(np.asarray, f(plant, nominal, gains, jax.random.PRNGKey(SEED), np.float64(sigma / sigma_max)))
             key = f"{name}/{case}"
             trajs[key] = tr
             entries[key] = _entry(tr)

@@ -3,6 +3,7 @@ step it replaces, and finite differences. Its mass matrix is a composite-rigid-b
 the XLA code does not have, so MuJoCo's M and bias forces are the reference for it. Its Euler and RK4 against
 MuJoCo's integrators: tests/test_dynamics.py."""
 import jax
+import jax.extend
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -164,6 +165,25 @@ def test_inverse_dynamics_matches_mujoco_and_its_gradient_finite_differences():
         mujoco.mj_fullM(m, d, M)
         np.testing.assert_allclose(tau[k], M @ acc[k] + d.qfrc_bias, rtol=0, atol=1e-10)
     w = jnp.asarray(rng.normal(size=7))
-    loss = jax.jit(lambda a, b, c: jnp.dot(w, ffi_plant.inverse_dynamics(p, a, b, c)))
-    args = tuple(jnp.asarray(x[0]) for x in (qs, vs, acc))
-    assert_grad_matches_fd(loss, args, (0, 1, 2))
+    loss = jax.jit(lambda a, b, c, m_: jnp.dot(w, ffi_plant.inverse_dynamics(p._replace(mass=m_), a, b, c)))
+    args = (*(jnp.asarray(x[0]) for x in (qs, vs, acc)), p.mass)
+    assert_grad_matches_fd(loss, args, (0, 1, 2, 3))  # the masses: the XLA VJP
+
+
+def test_backward_pass_traces_no_xla_dynamics_when_the_parameters_are_not_differentiated():
+    """The parameters' cotangent comes from the XLA step's VJP. With the parameters held (a plant
+    draw in tuning), that VJP is not traced at all: the gradient's jaxpr in (q, qd, tau) is a small
+    fraction of the XLA step's own. (Traced, it cost ~12 s of every tuning gradient's trace.)"""
+    p = _params()
+    q = jnp.linspace(-1, 1, 7)
+
+    def size(jaxpr):
+        sub = [v for e in jaxpr.eqns for v in e.params.values()]
+        sub = [j.jaxpr if isinstance(j, jax.extend.core.ClosedJaxpr) else j for j in sub]
+        return len(jaxpr.eqns) + sum(size(j) for j in sub if isinstance(j, jax.extend.core.Jaxpr))
+
+    held = lambda f: jax.make_jaxpr(jax.grad(lambda a, b, c: jnp.sum(f(p, a, b, c, 1e-3, "rk4")[1]), (0, 1, 2)))(q, q, q).jaxpr
+    moved = jax.make_jaxpr(jax.grad(lambda m_: jnp.sum(ffi_plant.step(p._replace(mass=m_), q, q, q, 1e-3, "rk4")[1])))(p.mass).jaxpr
+    xla_step = size(jax.make_jaxpr(lambda a: plant.step(p, a, a, a, 1e-3, "rk4"))(q).jaxpr)
+    assert size(moved) > xla_step  # differentiated parameters: the XLA VJP is there
+    assert size(held(ffi_plant.step)) < xla_step / 20, (size(held(ffi_plant.step)), xla_step)
