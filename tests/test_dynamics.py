@@ -215,8 +215,8 @@ def test_grad_through_dynamics_matches_finite_difference():
     p = _params(True)
     q, qd = _states(1, seed=8)
     q, qd = jnp.asarray(q[0]), jnp.asarray(qd[0])
-    f = lambda mass: jnp.sum(mj.forward_dynamics(p._replace(mass=mass), q, qd, jnp.ones(7)) ** 2)
-    g = jax.grad(f)(p.mass)
+    f = jax.jit(lambda mass: jnp.sum(mj.forward_dynamics(p._replace(mass=mass), q, qd, jnp.ones(7)) ** 2))
+    g = jax.jit(jax.grad(f))(p.mass)
     # eps = 1e-4: the central difference's error is 1e-8..2e-8 relative for all three masses; at
     # 1e-6 rounding in f (~1e-6 relative there) decides whether it passes
     eps = 1e-4
@@ -233,19 +233,20 @@ def test_forward_dynamics_vjp_matches_finite_differences_in_state_and_torque():
     tau0 = jnp.asarray(np.random.default_rng(10).normal(0, 3, 7))
     w = jnp.asarray(np.random.default_rng(11).normal(size=7))
     f = lambda q, qd, tau: jnp.dot(w, mj.forward_dynamics(p, q, qd, tau))
+    grad = jax.jit(jax.grad(f, argnums=(0, 1, 2)))
+    fv = jax.jit(jax.vmap(f))  # every shifted point of one state in one call (eager: ~4 000 ops dispatched per point)
+    eps = 1e-6
     for q, qd in zip(qs, qds):
-        q, qd = jnp.asarray(q), jnp.asarray(qd)
-        grads = jax.grad(f, argnums=(0, 1, 2))(q, qd, tau0)
-        eps = 1e-6
+        x = np.stack([q, qd, np.asarray(tau0)])
+        grads = grad(*x)
+        E = np.zeros((3, 7, 3, 7))  # [argument, component] -> a shift of (q, qd, tau)
+        for arg in range(3):
+            E[arg, np.arange(7), arg, np.arange(7)] = eps
+        pts = lambda sign: [jnp.asarray((x + sign * E).reshape(21, 3, 7)[:, a]) for a in range(3)]
+        fd = (np.asarray(fv(*pts(1))) - np.asarray(fv(*pts(-1)))).reshape(3, 7) / (2 * eps)
         for arg, g in enumerate(grads):
             for i in range(7):
-                e = jnp.zeros(7).at[i].set(eps)
-                args_p = [q, qd, tau0]
-                args_m = [q, qd, tau0]
-                args_p[arg] = args_p[arg] + e
-                args_m[arg] = args_m[arg] - e
-                fd = (f(*args_p) - f(*args_m)) / (2 * eps)
-                np.testing.assert_allclose(g[i], fd, rtol=1e-5, atol=1e-6 * max(1.0, abs(float(fd))))
+                np.testing.assert_allclose(g[i], fd[arg, i], rtol=1e-5, atol=1e-6 * max(1.0, abs(float(fd[arg, i]))))
 
 
 def test_twist_has_the_exact_zeros_and_nothing_else_moves():

@@ -36,6 +36,19 @@ def test_fused_rollout_equals_native(name, loop, opt, monkeypatch):
     """Five closed loops of 0.1 s (a batch that is no multiple of the kernel's 128 arms), GL blocks of
     8 over a 30-sample memory, saturation and backlash active: q, qd, u and s equal the native loop's
     to rounding, and so do the divergence flags."""
+    _fused_equals_native(name, loop, opt, "tile", monkeypatch)
+
+
+@pytest.mark.slow  # ~20 s each
+def test_fused_loop_form_of_the_near_products(monkeypatch):
+    """pallas_loop.NEAR = "loop" (the block's direct products as a loop, a benchmark alternative to
+    the default tile form): the same rollout as the native loop's, and one kernel per period."""
+    _fused_equals_native(*CASES[0], "loop", monkeypatch)
+    _lowers_to_one_kernel("loop", False, monkeypatch)
+
+
+def _fused_equals_native(name, loop, opt, near, monkeypatch):
+    monkeypatch.setattr(pallas_loop, "NEAR", near)
     p = _plant()
     ctrl, ref = mj.get_controller(name), hand_to_mouth()
     g = mj.make_gains(**GAINS, mu_s=0.7)
@@ -43,14 +56,10 @@ def test_fused_rollout_equals_native(name, loop, opt, monkeypatch):
     opts = mj.ControlOptions(memory_s=0.03, gl_block=8, **opt)
     keys = jax.random.split(jax.random.key(1), 5)
     run = lambda be: jax.jit(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.1, k, cfg=cfg, options=opts, backend=be)))(keys)
-    a = run("native")
-    # the two forms of the block's direct products (pallas_loop.NEAR): the loop form in one case
-    for near in ("tile", "loop") if name == "NCFPIDSMC" else ("tile",):
-        monkeypatch.setattr(pallas_loop, "NEAR", near)
-        b = run("fused")
-        for f, tol in (("q", 1e-11), ("qd", 1e-9), ("u", 1e-9), ("s", 1e-9)):
-            np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=tol, err_msg=f"{f} ({near})")
-        np.testing.assert_array_equal(b.diverged, a.diverged)
+    a, b = run("native"), run("fused")
+    for f, tol in (("q", 1e-11), ("qd", 1e-9), ("u", 1e-9), ("s", 1e-9)):
+        np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=tol, err_msg=f"{f} ({near})")
+    np.testing.assert_array_equal(b.diverged, a.diverged)
     assert float(jnp.max(jnp.abs(a.u))) >= 12.0 - 1e-9 or name == "FPID"  # the saturation acted
     assert float(jnp.max(jnp.abs(a.q))) > 1e-2
 
@@ -114,25 +123,12 @@ def test_fused_with_drawn_families(monkeypatch):
 
 def test_fused_kernel_lowers_for_a_gpu(monkeypatch):
     """The float32 loop lowers for CUDA without a GPU, x64 off as there, with the parameters compiled
-    in and drawn: ONE Triton kernel per control period, its block buffer updated in place (aliased)."""
-    monkeypatch.setattr(pallas_loop, "_interpret", lambda interpret: False)
+    in and drawn: ONE Triton kernel per control period, its block buffer updated in place (aliased);
+    and its reverse mode."""
+    for drawn in (False, True):
+        _lowers_to_one_kernel("tile", drawn, monkeypatch)
     with jax.enable_x64(False):
-        p = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _plant())
-        g = mj.make_gains(dtype=jnp.float32, **GAINS)
-        ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
-        cfg = mj.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5, integrator="rk4")
-        opts = mj.ControlOptions(memory_s=0.1, gl_block=16)
-        keys = jax.random.split(jax.random.key(0), 256)
-        masses = jnp.linspace(0.8, 1.2, 256, dtype=jnp.float32)
-        fixed = jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="fused").q[-1])
-        drawn = jax.vmap(lambda m, k: mj.rollout(p._replace(mass=p.mass * m), p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts,
-                                                  backend="fused").q[-1])
-        for near, f, args in (("tile", fixed, (keys,)), ("tile", drawn, (masses, keys)), ("loop", fixed, (keys,))):
-            monkeypatch.setattr(pallas_loop, "NEAR", near)
-            text = jax.jit(f).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-            calls = [line for line in text.splitlines() if "xla.gpu.triton" in line]
-            assert len(calls) == 1, f"expected one kernel, found {len(calls)}"
-            assert "output_operand_aliases" in calls[0]
+        p, g, ctrl, ref, cfg, opts, keys = _gpu_case()
         # reverse mode lowers too: the backward pass is the XLA control period with the Pallas plant's
         # kernels and their adjoint kernels (besides the fused kernel and the flush's sum); Euler: the
         # same ops as RK4's adjoint, a quarter of the code to lower
@@ -141,6 +137,31 @@ def test_fused_kernel_lowers_for_a_gpu(monkeypatch):
         loss = lambda g: jnp.mean(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg_e, options=opts, backend="fused").e)(keys) ** 2)
         text = jax.jit(jax.grad(loss)).trace(g).lower(lowering_platforms=("cuda",)).as_text()
         assert sum("xla.gpu.triton" in line for line in text.splitlines()) >= 5
+
+
+def _gpu_case():
+    """float32 (call under jax.enable_x64(False)): plant, gains, controller, reference, loop, options,
+    and 256 keys."""
+    p = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _plant())
+    g = mj.make_gains(dtype=jnp.float32, **GAINS)
+    ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
+    cfg = mj.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5, integrator="rk4")
+    opts = mj.ControlOptions(memory_s=0.1, gl_block=16)
+    return p, g, ctrl, ref, cfg, opts, jax.random.split(jax.random.key(0), 256)
+
+
+def _lowers_to_one_kernel(near, drawn, monkeypatch):
+    monkeypatch.setattr(pallas_loop, "_interpret", lambda interpret: False)
+    monkeypatch.setattr(pallas_loop, "NEAR", near)
+    with jax.enable_x64(False):
+        p, g, ctrl, ref, cfg, opts, keys = _gpu_case()
+        masses = jnp.linspace(0.8, 1.2, 256, dtype=jnp.float32)
+        f = jax.vmap(lambda m, k: mj.rollout(p._replace(mass=p.mass * m) if drawn else p, p, ctrl, g, ref, 0.032, k, cfg=cfg,
+                                             options=opts, backend="fused").q[-1])
+        text = jax.jit(f).trace(masses, keys).lower(lowering_platforms=("cuda",)).as_text()
+    calls = [line for line in text.splitlines() if "xla.gpu.triton" in line]
+    assert len(calls) == 1, f"expected one kernel, found {len(calls)} ({near}, drawn={drawn})"
+    assert "output_operand_aliases" in calls[0]
 
 
 def test_fused_refuses_what_it_cannot_run():

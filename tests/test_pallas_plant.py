@@ -112,10 +112,10 @@ def test_gradient_matches_finite_differences(method, adjoint, monkeypatch):
     loss = jax.jit(lambda *a: sum(jnp.dot(w[i], x) for i, x in enumerate(
         pallas_plant.step(p._replace(mass=a[4], friction_viscous=a[5]), a[0], a[1], a[2], 1e-2, method, a[3], 0.05))))
     args = (q, v, t, e, p.mass, p.friction_viscous)
-    assert_grad_matches_fd(loss, args, (0, 1, 2, 3, 4, 5))
+    full = assert_grad_matches_fd(loss, args, (0, 1, 2, 3, 4, 5))
     # traced parameters that carry no derivative (tuning's plant draws): the adjoint kernel then
     # computes the state's cotangents only (symbolic zeros); the same numbers as above
-    full, part = jax.grad(loss, argnums=(0, 1, 2, 3, 4, 5))(*args), jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
+    part = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
     for a, b in zip(part, full):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
     if method == "euler" or adjoint == "xla":
