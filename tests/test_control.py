@@ -284,8 +284,10 @@ def test_unrolled_loop_equals_rolled():
     p = mj.ideal(mj.etsmarse_params())
     g = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
     opts = C.ControlOptions(memory_s=0.05, gl_block=16, sign="tanh")
+    # the compiled plant (ffi): the loop's structure is what is under test, and the XLA plant's
+    # scalar graph, copied into each of the 3 unrolled steps, took most of this test's compile
     run = lambda u: R.rollout(p, p, C.NCFPIDSMC, g, RF.hand_to_mouth(), 0.101, jax.random.PRNGKey(1), options=opts,
-                              cfg=R.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5, unroll=u))
+                              cfg=R.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5, unroll=u), backend="ffi")
     a, c = run(1), run(3)
     np.testing.assert_allclose(c.q, a.q, rtol=0, atol=1e-12)
     np.testing.assert_allclose(c.u, a.u, rtol=0, atol=1e-9)
