@@ -25,8 +25,10 @@ GAINS = dict(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
 # and a per-joint disturbance, exact and smooth plant friction
 CASES = [
     ("NCFPIDSMC", dict(integrator="rk4", substeps=2), dict(sign="exact")),
-    ("NFSMC", dict(integrator="euler", substeps=1, disturbance_shared=False, friction_smooth=0.01),
-     dict(sign="tanh", eq8="derivative", share_mu=False, model_friction=False)),
+    # slow (~30 s): the NFSMC law's branches of the kernel; NCFPIDSMC (the default scenario's and the
+    # GPU config's controller) holds the kernel in the default suite
+    pytest.param("NFSMC", dict(integrator="euler", substeps=1, disturbance_shared=False, friction_smooth=0.01),
+                 dict(sign="tanh", eq8="derivative", share_mu=False, model_friction=False), marks=pytest.mark.slow),
     pytest.param("FPID", dict(integrator="rk4", substeps=1), {}, marks=pytest.mark.slow),  # (the smallest branch: slow)
 ]
 
@@ -123,10 +125,16 @@ def test_fused_with_drawn_families(monkeypatch):
 
 def test_fused_kernel_lowers_for_a_gpu(monkeypatch):
     """The float32 loop lowers for CUDA without a GPU, x64 off as there, with the parameters compiled
-    in and drawn: ONE Triton kernel per control period, its block buffer updated in place (aliased);
-    and its reverse mode."""
+    in and drawn: ONE Triton kernel per control period, its block buffer updated in place (aliased)."""
     for drawn in (False, True):
         _lowers_to_one_kernel("tile", drawn, monkeypatch)
+
+
+@pytest.mark.slow  # ~30 s; the adjoint kernels' lowering: test_pallas_plant.test_kernels_lower_for_a_gpu
+def test_fused_reverse_mode_lowers_for_a_gpu(monkeypatch):
+    """value_and_grad through the fused loop lowers for CUDA: the backward pass is the XLA control
+    period with the Pallas plant's kernels and their adjoint kernels."""
+    monkeypatch.setattr(pallas_loop, "_interpret", lambda interpret: False)
     with jax.enable_x64(False):
         p, g, ctrl, ref, cfg, opts, keys = _gpu_case()
         # reverse mode lowers too: the backward pass is the XLA control period with the Pallas plant's
