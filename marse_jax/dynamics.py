@@ -99,6 +99,13 @@ def _is0(x):
     return isinstance(x, float) and x == 0.0
 
 
+def _same(a, b):
+    """Both arrays of one dtype and shape: then lax's op is the operator's, bound directly (the
+    operator goes through jnp's promotion and a jit wrapper: ~2.5x the trace time per op, and the
+    scalar recursions here are thousands of ops)."""
+    return isinstance(a, jax.Array) and isinstance(b, jax.Array) and a.dtype == b.dtype and a.shape == b.shape
+
+
 def _mul(a, b):  # product that drops structural (Python-float) zeros and ones at trace time
     if _is0(a) or _is0(b):
         return 0.0
@@ -106,7 +113,7 @@ def _mul(a, b):  # product that drops structural (Python-float) zeros and ones a
         return b
     if isinstance(b, float) and b == 1.0:
         return a
-    return a * b
+    return jax.lax.mul(a, b) if _same(a, b) else a * b
 
 
 def _sum(terms):
@@ -115,7 +122,7 @@ def _sum(terms):
         return 0.0
     out = terms[0]
     for t in terms[1:]:
-        out = out + t
+        out = jax.lax.add(out, t) if _same(out, t) else out + t
     return out
 
 
