@@ -64,10 +64,20 @@ def test_a_drawn_plant_reads_and_batches_as_its_params():
     assert draws.params_of(one) is one.params and draws.params_of(ROBOT) is ROBOT
 
 
-def test_the_kernels_family_form_equals_the_xla_step_and_its_gradient(monkeypatch):
+def test_the_kernels_family_form_equals_the_xla_step(monkeypatch):
     """pallas_plant.step given Drawn plants (the family compiled in, z the only operands) against
-    plant.step on their ArmParams (add_human_arm's own arithmetic), and d/dz through the adjoint
-    kernel against central differences of the XLA step."""
+    plant.step on their ArmParams (add_human_arm's own arithmetic)."""
+    _family_form(monkeypatch, grad=False)
+
+
+@pytest.mark.slow  # ~35 s; the adjoint kernel against FD in the default suite: test_pallas_plant
+def test_the_kernels_family_form_gradient_equals_finite_differences_and_the_xla_gradient(monkeypatch):
+    """d/dz and d/dq through the family form's adjoint kernel against central differences of the
+    kernel, and d/dz against the XLA step's gradient."""
+    _family_form(monkeypatch, grad=True)
+
+
+def _family_form(monkeypatch, grad):
     F = _family()
     seen = []
     sources = pallas_plant._sources
@@ -79,6 +89,8 @@ def test_the_kernels_family_form_equals_the_xla_step_and_its_gradient(monkeypatc
     for x, y in zip(run(pallas_plant.step, F(z)), run(plant.step, F(z).params)):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
     assert seen and seen[-1][2] == F and len(seen[-1][3]) == 2, "expected the family form (two operand rows)"
+    if not grad:
+        return
     w = jnp.asarray(rng.normal(size=7))
     loss = jax.jit(lambda zz, qq: jnp.dot(w, pallas_plant.step(F(zz), qq, v[0], t[0], 1e-2, "euler", friction_smooth=0.05)[1]))
     assert_grad_matches_fd(loss, (z[1], q[0]), (0, 1))
