@@ -236,12 +236,12 @@ def test_forward_dynamics_vjp_matches_finite_differences_in_state_and_torque():
     grad = jax.jit(jax.grad(f, argnums=(0, 1, 2)))
     fv = jax.jit(jax.vmap(f))  # every shifted point of one state in one call (eager: ~4 000 ops dispatched per point)
     eps = 1e-6
+    E = np.zeros((3, 7, 3, 7))  # [argument, component] -> a shift of (q, qd, tau)
+    for arg in range(3):
+        E[arg, np.arange(7), arg, np.arange(7)] = eps
     for q, qd in zip(qs, qds):
         x = np.stack([q, qd, np.asarray(tau0)])
         grads = grad(*x)
-        E = np.zeros((3, 7, 3, 7))  # [argument, component] -> a shift of (q, qd, tau)
-        for arg in range(3):
-            E[arg, np.arange(7), arg, np.arange(7)] = eps
         pts = lambda sign: [jnp.asarray((x + sign * E).reshape(21, 3, 7)[:, a]) for a in range(3)]
         fd = (np.asarray(fv(*pts(1))) - np.asarray(fv(*pts(-1)))).reshape(3, 7) / (2 * eps)
         for arg, g in enumerate(grads):

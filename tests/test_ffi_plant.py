@@ -182,8 +182,8 @@ def test_backward_pass_traces_no_xla_dynamics_when_the_parameters_are_not_differ
         sub = [j.jaxpr if isinstance(j, jax.extend.core.ClosedJaxpr) else j for j in sub]
         return len(jaxpr.eqns) + sum(size(j) for j in sub if isinstance(j, jax.extend.core.Jaxpr))
 
-    held = lambda f: jax.make_jaxpr(jax.grad(lambda a, b, c: jnp.sum(f(p, a, b, c, 1e-3, "rk4")[1]), (0, 1, 2)))(q, q, q).jaxpr
+    held = size(jax.make_jaxpr(jax.grad(lambda a, b, c: jnp.sum(ffi_plant.step(p, a, b, c, 1e-3, "rk4")[1]), (0, 1, 2)))(q, q, q).jaxpr)
     moved = jax.make_jaxpr(jax.grad(lambda m_: jnp.sum(ffi_plant.step(p._replace(mass=m_), q, q, q, 1e-3, "rk4")[1])))(p.mass).jaxpr
     xla_step = size(jax.make_jaxpr(lambda a: plant.step(p, a, a, a, 1e-3, "rk4"))(q).jaxpr)
     assert size(moved) > xla_step  # differentiated parameters: the XLA VJP is there
-    assert size(held(ffi_plant.step)) < xla_step / 20, (size(held(ffi_plant.step)), xla_step)
+    assert held < xla_step / 20, (held, xla_step)
