@@ -320,6 +320,10 @@ def _arm_kernel(fn, n_in: int, n_out: int, block: int, interpret: bool, num_warp
                               out_specs=(spec,) * n_out, interpret=interpret, compiler_params=params)(*(lay(x) for x in xs))
         return tuple(o[:N_JOINTS, :B].T.reshape(lead + (N_JOINTS,)) for o in outs)
 
+    # jitted: the kernel is traced once per operand shape, not at every call (a tuning gradient
+    # launches the same kernels ~26 times: the sequential pass, the windows, their rematerialisation)
+    launch = jax.jit(launch)
+
     @jax.custom_batching.custom_vmap
     def op(*xs):
         return launch(*xs)
