@@ -123,6 +123,31 @@ def test_gradient_matches_finite_differences(method, adjoint, monkeypatch):
         assert_grad_matches_fd(tau, (q, v, t, p.mass), (0, 1, 2, 3))
 
 
+def test_a_kernel_is_traced_once_per_operand_shape():
+    """A rollout's gradient launches the same kernel many times (the forward pass, the windows,
+    their rematerialisation): its body must be traced once per operand shape, not per launch
+    (traced 26 times, gpu.toml's value_and_grad trace took 16 s on a CPU; session 18's note).
+    Checked by counting the body's traces over four launches at two shapes (plain and under vmap),
+    then once more from a new trace of the caller."""
+    calls = []
+
+    def body(x):
+        calls.append(1)
+        return ([2.0 * xj for xj in x],)
+
+    op = pallas_plant._arm_kernel(body, 1, 1, 8, interpret=True)
+    x = jnp.linspace(0.0, 1.0, 7)
+
+    def f(x):
+        y = op(op(x)[0])[0] + jax.vmap(lambda r: op(r)[0])(jnp.stack([x, 2 * x]))[1]
+        return jnp.sum(op(y)[0] ** 2)
+
+    assert float(f(x)) == pytest.approx(float(jnp.sum((8 * x + 8 * x) ** 2)), rel=1e-12)
+    assert len(calls) == 2, f"{len(calls)} traces of the kernel body for 2 operand shapes"
+    jax.jit(f)(x)  # a new trace of the caller reuses the kernel's
+    assert len(calls) == 2
+
+
 @pytest.mark.slow  # ~35 s; the Pallas loop is held to the compiled plant by test_control's parallel-windows test
 def test_rollout_with_pallas_backend_equals_native():
     """A batch of closed loops (boundary-layer sign, smooth friction: Lipschitz, so the two forms must
