@@ -307,8 +307,10 @@ def _id_bwd(res, g):
 
 
 inverse_dynamics.defvjp(_id_fwd, _id_bwd)
-# jitted (here and forward_dynamics): traced once per argument shape, and a vmapped rollout batches the
-# cached jaxpr instead of re-tracing the recursion (the native rollout's trace 1.4x shorter)
+# jitted: traced once per argument shape, and a vmapped rollout batches the cached jaxpr instead of
+# re-tracing the recursion (the default scenario's native value_and_grad trace 54 -> 43 s on a CPU; the
+# compiled program has the same instructions). forward_dynamics is not: jitted, its trace was 1.5x
+# shorter, but the compiled value_and_grad had 1.7 % more instructions and ran 4.5 % slower.
 inverse_dynamics = jax.jit(inverse_dynamics)
 
 
@@ -371,7 +373,6 @@ def _fd_bwd(res, g):
 
 
 forward_dynamics.defvjp(_fd_fwd, _fd_bwd)
-forward_dynamics = jax.jit(forward_dynamics)
 
 
 def kinetic_energy(params: ArmParams, q, qd):
