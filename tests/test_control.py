@@ -401,7 +401,7 @@ def test_window_sample_is_the_picked_windows_gradients_scaled():
         per = [vg(g0, key, jnp.asarray(w), 0)[1] for w in windows]  # each window's exact truncated gradient
         v_all, _ = vg(g0, key, ones, 0)
         v, got = vg(g0, key, ones, m)
-        assert float(v) == float(v_all)
+        assert float(v) == pytest.approx(float(v_all), rel=1e-13)  # the same forward pass (two programs: to rounding)
         picked = np.asarray(jax.random.permutation(jax.random.fold_in(key, R.WINDOW_SALT), nw)[:m])
         assert len(set(picked.tolist())) == m
         want = jax.tree.map(lambda *x: nw / m * sum(x[i] for i in picked), *per)

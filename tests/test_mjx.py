@@ -21,9 +21,9 @@ CT_GAINS = C.make_gains(kp=100.0, ki=0.0, kd=20.0, mu=1.0, alpha=0.0, lam=0.0, k
 TOL = 1e-8
 
 
-def _pair(name, gains, cfg, ref, duration=1.0, plant=PLANT):
+def _pair(name, gains, cfg, ref, duration=1.0, plant=PLANT, qd0=None):
     ctrl = C.get_controller(name)
-    f = lambda backend: jax.jit(lambda g: R.rollout(plant, PLANT, ctrl, g, ref, duration, cfg=cfg, backend=backend))(gains)
+    f = lambda backend: jax.jit(lambda g: R.rollout(plant, PLANT, ctrl, g, ref, duration, cfg=cfg, qd0=qd0, backend=backend))(gains)
     return f("native"), f("mjx")
 
 
@@ -47,11 +47,17 @@ def test_continuous_loop_agrees_on_both_backends(name, gains, ref):
 
 def test_sampled_loop_agrees_on_both_backends_with_euler_substeps():
     """Sampled-data NCFPIDSMC at 1 kHz with saturation, backlash and friction on: with the
-    semi-implicit Euler substep both backends hold friction over the substep the same way."""
+    semi-implicit Euler substep both backends hold friction over the substep the same way.
+
+    The arm starts moving (0.05 rad/s per joint): from rest, joint 7's first torque is ~1e-14 N m
+    (the reference's first pose is balanced), so its velocity after a substep is rounding noise and
+    the Coulomb term sign(qd) takes that noise's sign -- a 0.1 N m swing that the loop then carries.
+    The two backends' programs agree on that sign at XLA's default optimisation level and not at
+    LLVM -O0 (measured: joint 7's velocity after the first period 0.00873 vs -0.00304 rad/s)."""
     plant = mj.add_human_arm(mj.etsmarse_params(), 75.0)
     cfg = R.LoopConfig(mode="sampled", h=1e-3, substeps=2, integrator="euler")
     gains = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
-    a, b = _pair("NCFPIDSMC", gains, cfg, RF.hand_to_mouth(), plant=plant)
+    a, b = _pair("NCFPIDSMC", gains, cfg, RF.hand_to_mouth(), plant=plant, qd0=jnp.full(7, 0.05))
     assert not bool(a.diverged)
     np.testing.assert_allclose(b.q, a.q, atol=TOL, rtol=0)
     np.testing.assert_allclose(b.u, a.u, atol=1e-6, rtol=0)
