@@ -7,7 +7,7 @@
 # heldout_gpu22.json.
 TAIL_DEFAULT=60; source benchmarks/gpu_common.sh
 export PYTHONUNBUFFERED=1
-tune() { local tag=full${M:+_sample$M}; mkdir -p /tmp/gpu22; python -m tuning.tune --config configs/gpu.toml --out /tmp/gpu22/gpu22_$tag.toml ${M:+--window-sample $M} --no-baseline --no-report > $OUT/tune_gpu22${M:+_sample$M}_f64.log 2>&1; echo "rc=$?"; cp /tmp/gpu22/gpu22_$tag.toml /tmp/gpu22/gpu22_$tag.report.json $OUT/; grep -E "step +(0|1|2|50|99)/|wrote|rc=|rror" $OUT/tune_gpu22${M:+_sample$M}_f64.log ; }
+tune() { local tag=full${M:+_sample$M}; mkdir -p /tmp/gpu22; python -m tuning.tune --config configs/gpu.toml --out /tmp/gpu22/gpu22_$tag.toml --window-sample ${M:-0} --no-baseline --no-report > $OUT/tune_gpu22${M:+_sample$M}_f64.log 2>&1; echo "rc=$?"; cp /tmp/gpu22/gpu22_$tag.toml /tmp/gpu22/gpu22_$tag.report.json $OUT/; grep -E "step +(0|1|2|50|99)/|wrote|rc=|rror" $OUT/tune_gpu22${M:+_sample$M}_f64.log ; }
 export -f tune; export OUT
 [ "${FULL:-1}" != 0 ] && TAIL=20 t ${L1:-200} bash -c tune
 for m in ${MS:-3 5}; do M=$m TAIL=20 t ${L2:-150} bash -c tune; done
