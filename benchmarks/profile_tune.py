@@ -14,6 +14,7 @@ temporaries). Variants (each the config's scenario with one change):
 * ``forward_win`` -- the batch loss as the config runs it, without derivatives (windows in
                      sequence, or parallel windows' one forward pass);
 * ``vg``          -- value_and_grad as ``marse-tune`` runs it;
+* ``vg_all``      -- ``vg`` differentiating every window (train.window_sample 0; configs/gpu.toml samples 3);
 * ``vg_seq``      -- value_and_grad with the windows one after the other (parallel_windows false);
 * ``vg_par``      -- value_and_grad with the windows side by side (parallel_windows true);
 * ``vg_noremat``  -- value_and_grad without block rematerialisation (checkpoint_every 0);
@@ -68,6 +69,7 @@ CHANGES = {
     "vg_fused": ({}, True),
     "forward_fused_b32": ({"grad_window_s": 0.0}, False),
     "vg_fused_b32": ({}, True),
+    "vg_all": ({"window_sample": 0}, True),
     "vg_sample1": ({"window_sample": 1, "parallel_windows": True}, True),
     "vg_sample3": ({"window_sample": 3, "parallel_windows": True}, True),
     "vg_sample5": ({"window_sample": 5, "parallel_windows": True}, True),
@@ -123,6 +125,8 @@ def main(argv=None):
         change, grad = CHANGES[name]
         cfg = copy.deepcopy(cfg0)
         cfg["train"].update(change)
+        if not (cfg["train"]["parallel_windows"] and cfg["train"]["grad_window_s"] > 0):
+            cfg["train"]["window_sample"] = 0  # (configs/gpu.toml samples windows of its parallel windows)
         sc = L.make_scenario(cfg)._replace(**SCENARIO.get(name, {}))
         pallas_loop.BLOCK = FUSED_BLOCK.get(name, BLOCK0)
         plants, keys, _ = L.draw(key, t["seeds"], sc)

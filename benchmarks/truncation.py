@@ -52,7 +52,7 @@ def main(argv=None):
         for w in args.windows:
             cfg = C.load_toml(args.config)
             cfg.setdefault("scenario", {}).update(duration=T, backend=args.backend)
-            cfg.setdefault("train", {}).update(grad_window_s=w)
+            cfg.setdefault("train", {}).update(grad_window_s=w, window_sample=0)  # the truncated gradient itself, every window
             cfg = C.validate_tuning(cfg)
             sc = L.make_scenario(cfg)
             dt = jnp.dtype(cfg["scenario"]["dtype"])
