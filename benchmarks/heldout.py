@@ -28,10 +28,9 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import marse_jax as mj
     from tuning.config import load_gain_file
-    from tuning.tune import load_config, make_evaluator
+    from tuning.tune import _parse, load_config, make_evaluator
 
-    ns = argparse.Namespace(config=args.config, steps=None, seeds=None, duration=None, dtype=None, grad_window=None,
-                            friction_smooth=None, window_sample=None, out="unused.toml")
+    ns = _parse(["--config", args.config])  # marse-tune's own defaults for everything else
     cfg, _ = load_config(ns)
     n = args.seeds or cfg["train"]["eval_seeds"]
     t0 = time.perf_counter()

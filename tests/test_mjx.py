@@ -49,11 +49,11 @@ def test_sampled_loop_agrees_on_both_backends_with_euler_substeps():
     """Sampled-data NCFPIDSMC at 1 kHz with saturation, backlash and friction on: with the
     semi-implicit Euler substep both backends hold friction over the substep the same way.
 
-    The arm starts moving (0.05 rad/s per joint): from rest, joint 7's first torque is ~1e-14 N m
-    (the reference's first pose is balanced), so its velocity after a substep is rounding noise and
-    the Coulomb term sign(qd) takes that noise's sign -- a 0.1 N m swing that the loop then carries.
-    The two backends' programs agree on that sign at XLA's default optimisation level and not at
-    LLVM -O0 (measured: joint 7's velocity after the first period 0.00873 vs -0.00304 rad/s)."""
+    The arm starts moving (0.05 rad/s per joint). From rest at the reference's first pose, joint
+    7's first torque is ~1e-14 N m, so its velocity after a substep is rounding noise, and the
+    Coulomb term sign(qd) takes that noise's sign: a 0.1 N m swing that the loop then carries. The
+    two backends' programs agree on that sign at XLA's default optimisation level and not at LLVM
+    -O0 (measured: joint 7's velocity after the first period 0.00873 vs -0.00304 rad/s)."""
     plant = mj.add_human_arm(mj.etsmarse_params(), 75.0)
     cfg = R.LoopConfig(mode="sampled", h=1e-3, substeps=2, integrator="euler")
     gains = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
