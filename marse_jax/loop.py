@@ -185,6 +185,36 @@ def rollout(
                         backend, mjx_model, disturbance_scale)
 
 
+def _layout(n: int, b: int, cfg: LoopConfig):
+    """How a rollout of ``n`` steps runs, with GL blocks of ``b`` (0: none): ``(head, B, W, n_run)``
+    -- a first shorter block of ``head`` steps, checkpoint blocks of ``B`` steps (0: none), gradient
+    windows of ``W`` steps (0: none) and ``n_run >= n`` steps run in all (the last block padded)."""
+    unit = max(b, 1)
+    head = min((b - (1 if cfg.mode == "continuous" else 0) % b) % b, n) if b else 0
+    rest = n - head
+    B = int(cfg.checkpoint_every)
+    B = -(-B // unit) * unit if B > 0 and rest > B else 0
+    # Truncated backpropagation (cfg.grad_window = W > 0): the steps run in windows of W (rounded
+    # up to whole checkpoint or GL blocks) and the carried state -- plant, encoder, controller and
+    # its GL history -- enters every window after the first with its derivative cut
+    # (stop_gradient): the gradient is then the sum over windows of each window's cost's gradient
+    # with the window's initial state held, which does not grow with the horizon as the full
+    # pathwise gradient of a long closed loop does (README, Tuning). The values are unchanged.
+    W = int(cfg.grad_window)
+    W = -(-W // max(B, unit)) * max(B, unit) if 0 < W < rest else 0
+    n_run = head + (-(-rest // W) * W if W else -(-rest // B) * B if B else -(-rest // unit) * unit)
+    return head, B, W, n_run
+
+
+def gradient_windows(cfg: LoopConfig, options: ControlOptions, controller: Controller, duration: float) -> int:
+    """The number of truncated-backpropagation windows of a rollout of ``duration`` s (0: no windows):
+    ``cfg.grad_window`` rounded up to whole checkpoint (or GL) blocks, so that, e.g., windows of 64
+    steps with ``checkpoint_every = 128`` are windows of 128 steps. ``window_sample`` picks among these."""
+    b = int(options.gl_block) if controller.flush is not None else 0
+    head, _, W, n_run = _layout(int(round(duration / cfg.h)), b, cfg)
+    return (n_run - head) // W if W else 0
+
+
 def _rollout(plant_params, nominal, controller, gains, reference, duration, key, cfg, options, q0, qd0, backend,
              mjx_model, disturbance_scale) -> Trajectory:
     cfg.validate()
@@ -252,20 +282,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     # The steps run: with blocks, a first (shorter) block in the continuous mode -- it pushed e_0
     # before the loop and blocks are counted in samples pushed; then whole blocks (of b steps, or
     # of checkpoint_every rounded up to b), the last one padded past the end.
-    unit = max(b, 1)
-    head = min((b - (1 if cfg.mode == "continuous" else 0) % b) % b, n) if b else 0
-    rest = n - head
-    B = int(cfg.checkpoint_every)
-    B = -(-B // unit) * unit if B > 0 and rest > B else 0
-    # Truncated backpropagation (cfg.grad_window = W > 0): the steps run in windows of W (rounded
-    # up to whole checkpoint or GL blocks) and the carried state -- plant, encoder, controller and
-    # its GL history -- enters every window after the first with its derivative cut
-    # (stop_gradient): the gradient is then the sum over windows of each window's cost's gradient
-    # with the window's initial state held, which does not grow with the horizon as the full
-    # pathwise gradient of a long closed loop does (README, Tuning). The values are unchanged.
-    W = int(cfg.grad_window)
-    W = -(-W // max(B, unit)) * max(B, unit) if 0 < W < rest else 0
-    n_run = head + (-(-rest // W) * W if W else -(-rest // B) * B if B else -(-rest // unit) * unit)
+    head, B, W, n_run = _layout(n, b, cfg)
     noise = _noise_table(key, n_run, cfg, dt)
 
     def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, mjx_model=mjx_model, phi=options.phi):

@@ -148,3 +148,26 @@ def test_friction_smooth_smooths_the_training_plant_only():
     cost = lambda sc, exact: float(L.rollout_cost(g, one, keys[0], sc, 0.1, exact_sign=exact)[0])
     assert cost(sm, True) == cost(ex, True)
     assert abs(cost(sm, False) - cost(ex, False)) > 1e-6 * cost(ex, False)
+
+
+@pytest.mark.parametrize("duration, window_s, every, windows", [
+    (10.0, 1.0, 128, 10),   # configs/gpu.toml: 1000-step windows -> 1024 (8 blocks of 128); 10 000 steps -> 10
+    (2.0, 1.0, 128, 2),     # 2000 steps in windows of 1024: 2
+    (0.256, 0.064, 128, 2),  # 64-step windows rounded up to one 128-step block: 256 / 128
+    (0.256, 0.064, 32, 4),  # 64 = 2 blocks of 32: 256 / 64
+    (0.256, 0.0, 32, 0),    # no windows
+])
+def test_window_sample_counts_the_windows_after_rounding_to_checkpoint_blocks(duration, window_s, every, windows):
+    """train.window_sample picks among the rollout's gradient windows, which are grad_window_s
+    rounded up to whole checkpoint blocks (GL blocks of 64 divide them here); the counts are worked
+    out by hand. A sample not below the count differentiates every window, and the report says so."""
+    cfg = C.load_toml(os.path.join(ROOT, "configs", "gpu.toml"))
+    cfg["scenario"]["duration"] = duration
+    cfg["train"].update(grad_window_s=window_s, checkpoint_every=every, window_sample=3 if window_s else 0)
+    cfg = C.validate_tuning(cfg)
+    assert tune.sampled_windows(cfg)[1] == windows
+    if windows:
+        hist = [{"step": 0, "loss": 1.0, "grad_norm": 1.0, "diverged": 0, "accepted": True, "phi": 0.5}]
+        args = tune._parse(["--config", "configs/gpu.toml"])
+        text = tune.report_markdown(cfg, hist, {}, {"wall_s": 1.0, "first_step_s": 1.0, "steps_s": 0.0}, args)
+        assert (f"3 of the {windows} parallel" in text) if windows > 3 else (f"every one of the {windows} parallel" in text)

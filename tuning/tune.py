@@ -275,6 +275,16 @@ def loss_png(hist):
     return buf.getvalue()
 
 
+def sampled_windows(cfg):
+    """(train.window_sample, the number of gradient windows of a training rollout): windows are
+    rounded up to whole checkpoint blocks, so a short horizon may have fewer than the config implies."""
+    from marse_jax.loop import gradient_windows
+    from tuning import loss as L
+
+    sc = L.make_scenario(cfg)
+    return cfg["train"]["window_sample"], gradient_windows(sc.loop, sc.options, sc.controller, sc.duration)
+
+
 def report_markdown(cfg, hist, evals, timing, args, baseline=None):
     def fmt(v):
         return "[" + ", ".join(f"{x:.3g}" for x in v) + "]"
@@ -308,8 +318,12 @@ def report_markdown(cfg, hist, evals, timing, args, baseline=None):
               "the continuous mode (RK4) "
               "drops saturation and backlash, which it cannot represent."]
     if t["window_sample"] > 0:
-        lines += ["", f"Training gradients differentiated {t['window_sample']} of the parallel gradient windows per rollout, "
-                  "drawn from its key and scaled (train.window_sample): an unbiased estimate of the truncated gradient."]
+        nw = sampled_windows(cfg)[1]
+        lines += ["", f"Training gradients differentiated {t['window_sample']} of the {nw} parallel gradient windows per rollout, "
+                  "drawn from its key and scaled (train.window_sample): an unbiased estimate of the truncated gradient."
+                  if t["window_sample"] < nw else
+                  f"Training gradients differentiated every one of the {nw} parallel gradient windows: train.window_sample "
+                  f"= {t['window_sample']} is not below their number (windows are rounded up to whole checkpoint blocks)."]
     if t["friction_smooth"] > 0:
         lines += ["", f"Training rollouts smoothed the plant's Coulomb sign as tanh(qd / {t['friction_smooth']:g} rad/s) "
                   "(train.friction_smooth); every evaluation here and CMA-ES ran the exact plant."]
@@ -350,6 +364,10 @@ def main(argv=None):
     print(f"marse-tune: {cfg['scenario']['controller']} on {cfg['scenario']['reference']}, {cfg['scenario']['mode']} mode, "
           f"{cfg['scenario']['duration']:g} s rollouts, {cfg['train']['seeds']} seeds/step, {tuner.steps} steps"
           + (f", resuming at step {state['step']}" if args.resume else ""), flush=True)
+    m, nw = sampled_windows(cfg)
+    if 0 < m and m >= nw:
+        print(f"marse-tune: train.window_sample = {m} is not below the {nw} gradient windows of this scenario "
+              "(windows are rounded up to whole checkpoint blocks): every window is differentiated", flush=True)
     done_at_start = state["step"]
     timing = {"first_step_s": None, "steps_s": 0.0}  # the first step includes the compile
     while state["step"] < tuner.steps:
