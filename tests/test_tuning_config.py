@@ -165,7 +165,7 @@ def test_window_sample_counts_the_windows_after_rounding_to_checkpoint_blocks(du
     cfg["scenario"]["duration"] = duration
     cfg["train"].update(grad_window_s=window_s, checkpoint_every=every, window_sample=3 if window_s else 0)
     cfg = C.validate_tuning(cfg)
-    assert tune.sampled_windows(cfg)[1] == windows
+    assert tune.window_count(cfg) == windows
     if windows:
         hist = [{"step": 0, "loss": 1.0, "grad_norm": 1.0, "diverged": 0, "accepted": True, "phi": 0.5}]
         args = tune._parse(["--config", "configs/gpu.toml"])

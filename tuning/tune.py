@@ -275,14 +275,15 @@ def loss_png(hist):
     return buf.getvalue()
 
 
-def sampled_windows(cfg):
-    """(train.window_sample, the number of gradient windows of a training rollout): windows are
-    rounded up to whole checkpoint blocks, so a short horizon may have fewer than the config implies."""
+def window_count(cfg):
+    """The number of gradient windows of a training rollout (what train.window_sample picks among):
+    windows are rounded up to whole checkpoint blocks, so a short horizon may have fewer than the
+    config implies."""
     from marse_jax.loop import gradient_windows
     from tuning import loss as L
 
     sc = L.make_scenario(cfg)
-    return cfg["train"]["window_sample"], gradient_windows(sc.loop, sc.options, sc.controller, sc.duration)
+    return gradient_windows(sc.loop, sc.options, sc.controller, sc.duration)
 
 
 def report_markdown(cfg, hist, evals, timing, args, baseline=None):
@@ -318,7 +319,7 @@ def report_markdown(cfg, hist, evals, timing, args, baseline=None):
               "the continuous mode (RK4) "
               "drops saturation and backlash, which it cannot represent."]
     if t["window_sample"] > 0:
-        nw = sampled_windows(cfg)[1]
+        nw = window_count(cfg)
         lines += ["", f"Training gradients differentiated {t['window_sample']} of the {nw} parallel gradient windows per rollout, "
                   "drawn from its key and scaled (train.window_sample): an unbiased estimate of the truncated gradient."
                   if t["window_sample"] < nw else
@@ -364,8 +365,8 @@ def main(argv=None):
     print(f"marse-tune: {cfg['scenario']['controller']} on {cfg['scenario']['reference']}, {cfg['scenario']['mode']} mode, "
           f"{cfg['scenario']['duration']:g} s rollouts, {cfg['train']['seeds']} seeds/step, {tuner.steps} steps"
           + (f", resuming at step {state['step']}" if args.resume else ""), flush=True)
-    m, nw = sampled_windows(cfg)
-    if 0 < m and m >= nw:
+    m = cfg["train"]["window_sample"]
+    if m and m >= (nw := window_count(cfg)):
         print(f"marse-tune: train.window_sample = {m} is not below the {nw} gradient windows of this scenario "
               "(windows are rounded up to whole checkpoint blocks): every window is differentiated", flush=True)
     done_at_start = state["step"]
