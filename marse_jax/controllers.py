@@ -191,6 +191,11 @@ class Controller(NamedTuple):
     # flush(state, gains, h, options) -> state: called by the loop after every
     # ControlOptions.gl_block steps when > 0 (None: the controller keeps no blocked history)
     flush: Callable | None = None
+    # law_state(state, updated) -> the state to give law when update(state, ..., e) has already run
+    # with the same sample e: state with updated's history buffer (the slot just written weighs 0
+    # in the law's sums: the same values), so that the law's read of the buffer follows its write
+    # and the buffer is updated in place (loop._control_period). None: law reads state.
+    law_state: Callable | None = None
 
 
 # ---- the fractional state shared by the paper's controllers -----------------------------------------
@@ -330,7 +335,12 @@ def _fractional_controller(name, use_fpid, use_nfsmc):
     def flush(st, gains, h, options):
         return st._replace(gl=fr.gl_block_flush(st.gl)) if isinstance(st.gl, fr.GLBlocks) else st
 
-    return Controller(name, init, law, update, flush)
+    def law_state(st, st1):
+        # the newest sample's slot: lag 0 in both forms, whose weight is zeroed (near tables, gl_past_tables)
+        gl = st.gl._replace(rbuf=st1.gl.rbuf) if isinstance(st.gl, fr.GLBlocks) else st.gl._replace(history=st1.gl.history)
+        return st._replace(gl=gl)
+
+    return Controller(name, init, law, update, flush, law_state)
 
 
 FPID = _fractional_controller("FPID", True, False)

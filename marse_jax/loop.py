@@ -566,7 +566,13 @@ def _control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd
     T = cfg.h
     y = plant.backlash(y, q, plant_params.backlash)  # the encoder reading
     ctx = _context(nominal, y, v, r, rd, rdd)
-    law, s = controller.law(st, gains, ctx, options, T)
+    # The update first, and the law read from the updated history where the controller can
+    # (Controller.law_state: the same values, the new sample's slot weighing 0 in the law's sums).
+    # The law's read of the history then depends on the write, so XLA updates the buffer in place;
+    # read from the old state, the read and the write were unordered and XLA copied the whole
+    # buffer (rollouts x 7 x GL block) every period to keep the old one (benchmarks/hlo_copies.py).
+    st1 = controller.update(st, gains, ctx.e, T, options)
+    law, s = controller.law(st if controller.law_state is None else controller.law_state(st, st1), gains, ctx, options, T)
     # The model part M a + b in one Newton-Euler pass of the nominal model at the measured state.
     if backend == "ffi":
         from .ffi_plant import inverse_dynamics as model_id
@@ -575,7 +581,6 @@ def _control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd
     else:
         model_id = dynamics.inverse_dynamics
     u = plant.saturate(law.at(ctx.e, ctx.ed, lambda a: model_id(nominal, y, v, a)), plant_params.torque_limit)
-    st1 = controller.update(st, gains, ctx.e, T, options)
     hp = T / cfg.substeps
 
     def sub(c, _):

@@ -272,6 +272,38 @@ def test_gl_blocks_rollout_equals_per_step_sums(mode):
                     np.testing.assert_allclose(a, e, rtol=1e-7, atol=1e-9 * float(jnp.abs(e).max()), err_msg=f"d/d{f} {frac} b={b}")
 
 
+@pytest.mark.parametrize("name", ["FPID", "NFSMC", "NCFPIDSMC"])
+@pytest.mark.parametrize("gl_block", [0, 16])
+def test_law_reads_the_same_from_the_updated_history(name, gl_block):
+    """Controller.law_state: the sampled loop runs the update first and the law on the updated
+    history buffer (so XLA writes the buffer in place). The slot just written is lag 0, whose weight
+    is zeroed in the law's sums, so the law must be the same bit for bit -- at every phase of a block
+    and with the ring buffer wrapped (stale samples in the slot being overwritten)."""
+    rng = np.random.default_rng(1)
+    p = mj.etsmarse_params()
+    h = 1e-3
+    opts = C.ControlOptions(memory_s=0.04, gl_block=gl_block, share_mu=False)  # L = 40: wrapped after 40 pushes
+    gains = C.make_gains(kp=rng.uniform(1, 100, 7), ki=rng.uniform(1, 50, 7), kd=rng.uniform(1, 50, 7), mu=rng.uniform(0.2, 0.9, 7),
+                         alpha=rng.uniform(1, 30, 7), lam=rng.uniform(1, 15, 7), ks=rng.uniform(1, 25, 7), mu_s=rng.uniform(0.2, 0.9, 7))
+    ctrl = C.get_controller(name)
+    assert ctrl.law_state is not None
+    st = ctrl.init(p, gains, h, opts, jnp.zeros(7), jnp.zeros(7))
+    F = jnp.asarray(rng.normal(0, 1, 7))
+    checked = 0
+    for k in range(75):
+        e = jnp.asarray(rng.normal(0, 0.1, 7))
+        ctx = C.LawContext(*(jnp.asarray(rng.normal(0, 0.5, 7)) for _ in range(3)), e, jnp.asarray(rng.normal(0, 0.5, 7)), F)
+        st1 = ctrl.update(st, gains, e, h, opts)
+        if k % 4 == 0 or k >= 60:
+            a, s_a = ctrl.law(st, gains, ctx, opts, h)
+            b, s_b = ctrl.law(ctrl.law_state(st, st1), gains, ctx, opts, h)
+            for x, y in zip(jax.tree.leaves((a, s_a)), jax.tree.leaves((b, s_b))):
+                np.testing.assert_array_equal(np.asarray(y), np.asarray(x), err_msg=f"step {k}")
+            checked += 1
+        st = ctrl.flush(st1, gains, h, opts) if gl_block and (k + 1) % gl_block == 0 else st1
+    assert checked > 25
+
+
 def test_gl_block_option_refused_when_bad():
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="gl_block"):

@@ -1,0 +1,156 @@
+"""The copies in a tuning config's compiled value_and_grad: which buffers XLA copies, where, how often.
+
+A profile of configs/gpu.toml's tuning step on an H100 (results/bench/gpu21_h100_profile_vg.json) had
+`memcpy128` as its largest item: 7 432 device-to-device copies per step, 12 % of the time. This lists
+the copy instructions of the optimised HLO that are not inside a fusion (a copy inside a fusion is a
+layout change in registers, not a memory copy), each with its shape, bytes, the computation it is in
+and how many times it runs per call: the product of the trip counts of the while loops around it
+(XLA's `known_trip_count`). Runs on any backend; the GPU's program is the one that matters.
+
+    python benchmarks/hlo_copies.py --config configs/gpu.toml [--seeds N] [--duration S] [--backend B] [--json FILE] [--hlo FILE.gz]
+"""
+import argparse
+import collections
+import gzip
+import json
+import re
+import sys
+import time
+
+DTYPE_BYTES = {"f64": 8, "f32": 4, "f16": 2, "bf16": 2, "s64": 8, "u64": 8, "s32": 4, "u32": 4, "s8": 1, "u8": 1,
+               "pred": 1, "c64": 8, "c128": 16, "s16": 2, "u16": 2}
+
+
+def parse(txt):
+    """{computation: [instruction lines]} of an HLO module's text."""
+    comps, cur = {}, None
+    for line in txt.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) \(.*\{\s*$", line)
+        if m:
+            cur = m.group(1)
+            comps[cur] = []
+            if line.startswith("ENTRY"):
+                comps["__entry__"] = cur
+        elif cur and line.startswith("  "):
+            comps[cur].append(line)
+    return comps
+
+
+def multipliers(comps):
+    """How many times each computation runs per call of the entry: trip counts multiplied along while
+    bodies (conditions, calls and conditional branches count once; fusions are not followed)."""
+    mult = collections.Counter()
+    fused = set()
+
+    def visit(c, k):
+        mult[c] += k
+        for line in comps.get(c, []):
+            if " fusion(" in line:
+                for f in re.findall(r"calls=%([\w.\-]+)", line):
+                    fused.add(f)
+                continue
+            if " while(" in line:
+                body = re.search(r"body=%([\w.\-]+)", line).group(1)
+                cond = re.search(r"condition=%([\w.\-]+)", line).group(1)
+                n = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+                n = int(n.group(1)) if n else 1
+                visit(body, k * n)
+                visit(cond, k * (n + 1))
+                continue
+            for callee in re.findall(r"(?:to_apply|calls|branch_computations=\{|true_computation|false_computation)=?%([\w.\-]+)", line):
+                if " reduce(" in line or " scatter(" in line or " sort(" in line or " map(" in line or "reduce-window(" in line:
+                    continue  # reducers run per element inside the op, not as instructions
+                visit(callee, k)
+            m = re.search(r"branch_computations=\{([^}]*)\}", line)
+            if m:
+                for callee in re.findall(r"%([\w.\-]+)", m.group(1)):
+                    visit(callee, k)
+
+    visit(comps["__entry__"], 1)
+    return mult, fused
+
+
+def copies(txt):
+    comps = parse(txt)
+    mult, fused = multipliers(comps)
+    rows = collections.defaultdict(lambda: {"count": 0, "bytes": 0})
+    for c, lines in comps.items():
+        if c == "__entry__" or c in fused or not mult.get(c):
+            continue
+        for line in lines:
+            if not re.search(r"\s(copy|copy-start)\(", line):
+                continue
+            m = re.search(r"= (\w+)\[([\d,]*)\]", line)
+            if not m:
+                continue
+            n = 1
+            for d in m.group(2).split(","):
+                n *= int(d) if d else 1
+            b = n * DTYPE_BYTES.get(m.group(1), 8)
+            op = re.search(r'op_name="([^"]*)"', line)
+            key = (c, f"{m.group(1)}[{m.group(2)}]")
+            r = rows[key]
+            r["count"] += 1
+            r["bytes"] = b
+            r["runs"] = mult[c]
+            r["op_name"] = op.group(1)[-160:] if op else ""
+    out = [{"computation": c, "shape": s, "copies": r["count"], "bytes_each": r["bytes"], "runs_per_call": r["runs"],
+            "executions_per_call": r["count"] * r["runs"], "bytes_per_call": r["count"] * r["runs"] * r["bytes"],
+            "op_name": r["op_name"]} for (c, s), r in rows.items()]
+    out.sort(key=lambda r: -r["bytes_per_call"])
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="configs/gpu.toml")
+    ap.add_argument("--seeds", type=int, help="override train.seeds")
+    ap.add_argument("--window-sample", type=int, help="override train.window_sample")
+    ap.add_argument("--duration", type=float, help="override scenario.duration (s)")
+    ap.add_argument("--backend", help="override scenario.backend")
+    ap.add_argument("--json", help="write the rows here")
+    ap.add_argument("--hlo", help="write the optimised HLO text here (gzip)")
+    ap.add_argument("--top", type=int, default=30)
+    a = ap.parse_args(argv)
+
+    from marse_jax.sharding import cpu_codegen_flags
+
+    cpu_codegen_flags()
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    from tuning.tune import Tuner, _parse, load_config
+
+    cli = ["--config", a.config, "--out", "/tmp/hlo_copies.toml"]
+    cli += ["--seeds", str(a.seeds)] if a.seeds else []
+    cli += ["--window-sample", str(a.window_sample)] if a.window_sample is not None else []
+    cli += ["--duration", str(a.duration)] if a.duration else []
+    cfg, table = load_config(_parse(cli))
+    if a.backend:
+        cfg["scenario"]["backend"] = a.backend
+    tuner = Tuner(cfg, table)
+    st = tuner.init_state()
+    t0 = time.perf_counter()
+    txt = tuner._vg.lower(st["theta"], jax.random.PRNGKey(0), jnp.asarray(tuner.phi(0))).compile().as_text()
+    compile_s = time.perf_counter() - t0
+    if a.hlo:
+        with gzip.open(a.hlo, "wt") as f:
+            f.write(txt)
+    rows = copies(txt)
+    tot_n = sum(r["executions_per_call"] for r in rows)
+    tot_b = sum(r["bytes_per_call"] for r in rows)
+    print(f"{jax.devices()[0].device_kind}: compile {compile_s:.1f} s; {len(txt) / 1e6:.1f} MB of HLO; unfused copies per call: "
+          f"{tot_n} executions, {tot_b / 1e9:.3f} GB")
+    for r in rows[:a.top]:
+        print(f"{r['bytes_per_call'] / 1e6:10.1f} MB  {r['executions_per_call']:7d} x {r['bytes_each'] / 1e6:8.3f} MB  "
+              f"{r['shape']:28s} {r['computation'][:60]}  {r['op_name'][-90:]}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"device": jax.devices()[0].device_kind, "config": a.config, "seeds": cfg["train"]["seeds"],
+                       "window_sample": cfg["train"]["window_sample"], "backend": cfg["scenario"]["backend"],
+                       "compile_s": compile_s, "executions_per_call": tot_n, "bytes_per_call": tot_b, "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
