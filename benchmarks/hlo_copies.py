@@ -13,26 +13,21 @@ import argparse
 import collections
 import gzip
 import json
+import os
 import re
 import sys
 import time
 
-DTYPE_BYTES = {"f64": 8, "f32": 4, "f16": 2, "bf16": 2, "s64": 8, "u64": 8, "s32": 4, "u32": 4, "s8": 1, "u8": 1,
-               "pred": 1, "c64": 8, "c128": 16, "s16": 2, "u16": 2}
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks.kernels import _nbytes, computations, opcode  # noqa: E402
 
 
 def parse(txt):
-    """{computation: [instruction lines]} of an HLO module's text."""
-    comps, cur = {}, None
-    for line in txt.splitlines():
-        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) \(.*\{\s*$", line)
-        if m:
-            cur = m.group(1)
-            comps[cur] = []
-            if line.startswith("ENTRY"):
-                comps["__entry__"] = cur
-        elif cur and line.startswith("  "):
-            comps[cur].append(line)
+    """{computation: [instruction lines]} of an HLO module's text (kernels.computations), and the
+    entry computation's name under "__entry__"."""
+    comps = computations(txt)
+    comps["__entry__"] = re.search(r"^ENTRY\s+%?([\w.\-]+)", txt, re.M).group(1)
     return comps
 
 
@@ -45,25 +40,20 @@ def multipliers(comps):
     def visit(c, k):
         mult[c] += k
         for line in comps.get(c, []):
-            if " fusion(" in line:
-                for f in re.findall(r"calls=%([\w.\-]+)", line):
-                    fused.add(f)
-                continue
-            if " while(" in line:
-                body = re.search(r"body=%([\w.\-]+)", line).group(1)
-                cond = re.search(r"condition=%([\w.\-]+)", line).group(1)
+            op = opcode(line)
+            if op == "fusion":
+                fused.update(re.findall(r"calls=%([\w.\-]+)", line))
+            elif op == "while":
                 n = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
                 n = int(n.group(1)) if n else 1
-                visit(body, k * n)
-                visit(cond, k * (n + 1))
-                continue
-            for callee in re.findall(r"(?:to_apply|calls|branch_computations=\{|true_computation|false_computation)=?%([\w.\-]+)", line):
-                if " reduce(" in line or " scatter(" in line or " sort(" in line or " map(" in line or "reduce-window(" in line:
-                    continue  # reducers run per element inside the op, not as instructions
-                visit(callee, k)
-            m = re.search(r"branch_computations=\{([^}]*)\}", line)
-            if m:
-                for callee in re.findall(r"%([\w.\-]+)", m.group(1)):
+                visit(re.search(r"body=%([\w.\-]+)", line).group(1), k * n)
+                visit(re.search(r"condition=%([\w.\-]+)", line).group(1), k * (n + 1))
+            elif op in ("call", "conditional", "async-start", "custom-call"):
+                # (reduce, scatter, sort, map: their computations run per element inside the op)
+                m = re.search(r"branch_computations=\{([^}]*)\}", line)
+                callees = re.findall(r"%([\w.\-]+)", m.group(1)) if m else re.findall(r"(?:to_apply|calls)=%([\w.\-]+)", line)
+                callees += re.findall(r"(?:true|false)_computation=%([\w.\-]+)", line)
+                for callee in callees:
                     visit(callee, k)
 
     visit(comps["__entry__"], 1)
@@ -78,20 +68,13 @@ def copies(txt):
         if c == "__entry__" or c in fused or not mult.get(c):
             continue
         for line in lines:
-            if not re.search(r"\s(copy|copy-start)\(", line):
+            if opcode(line) not in ("copy", "copy-start"):
                 continue
-            m = re.search(r"= (\w+)\[([\d,]*)\]", line)
-            if not m:
-                continue
-            n = 1
-            for d in m.group(2).split(","):
-                n *= int(d) if d else 1
-            b = n * DTYPE_BYTES.get(m.group(1), 8)
+            shape = line.split(" = ", 1)[1].split(" ", 1)[0]
             op = re.search(r'op_name="([^"]*)"', line)
-            key = (c, f"{m.group(1)}[{m.group(2)}]")
-            r = rows[key]
+            r = rows[(c, shape)]
             r["count"] += 1
-            r["bytes"] = b
+            r["bytes"] = _nbytes(shape)
             r["runs"] = mult[c]
             r["op_name"] = op.group(1)[-160:] if op else ""
     out = [{"computation": c, "shape": s, "copies": r["count"], "bytes_each": r["bytes"], "runs_per_call": r["runs"],

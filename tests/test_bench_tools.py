@@ -1,9 +1,10 @@
-"""The benchmark helpers that read compiled programs (benchmarks/kernels.py)."""
+"""The benchmark helpers that read compiled programs (benchmarks/kernels.py, hlo_copies.py)."""
 import os
 import sys
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -69,3 +70,34 @@ def test_triton_launch_counts_follow_the_call_graph():
             "  func.func private @launch(%arg0: tensor<8xf64>) {\n" + tri + "  }\n"
             "  func.func private @orphan(%arg0: tensor<8xf64>) {\n" + tri + "  }\n}\n")
     assert _launch_counts(text) == [1, 6, 1]
+
+
+def test_copies_finds_the_history_copy_that_the_law_order_removes():
+    """benchmarks/hlo_copies.py on the sampled loop (NCFPIDSMC, GL blocks of 16, 2 rollouts of 64
+    periods): with the law reading the history before the update writes it (law_state off, the old
+    order), XLA copies the (2, 7, 16) history buffer at every period -- the tool counts >= 64 such
+    copies per call, each in a loop body run 64 times; with the law reading the updated buffer
+    (Controller.law_state, the loop's order) there is no copy of it left, and the loop is the same."""
+    from benchmarks.hlo_copies import copies
+
+    import marse_jax as mj
+    from marse_jax import controllers as C
+    from marse_jax import references as RF
+
+    p = mj.ideal(mj.etsmarse_params())
+    g = C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+    opts = C.ControlOptions(memory_s=0.05, gl_block=16, sign="tanh")
+    cfg = mj.LoopConfig(mode="sampled", substeps=1, disturbance_sigma=0.5)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    ref = RF.hand_to_mouth()
+
+    def run(ctrl):
+        f = jax.jit(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.064, k, cfg=cfg, options=opts, backend="ffi").q))
+        rows = [r for r in copies(f.lower(keys).compile().as_text()) if r["shape"].startswith("f64[2,7,16]")]
+        return sum(r["executions_per_call"] for r in rows), f(keys)
+
+    n_old, q_old = run(C.NCFPIDSMC._replace(law_state=None))
+    n_new, q_new = run(C.NCFPIDSMC)
+    assert n_old >= 64, n_old  # (XLA:CPU, jax 0.10.2: 128, two per period)
+    assert n_new == 0, n_new
+    np.testing.assert_array_equal(np.asarray(q_new), np.asarray(q_old))
