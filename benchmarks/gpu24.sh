@@ -1,8 +1,8 @@
 # Issue 5's GPU target, attempt 24: configs/gpu.toml's 100-step tune with the law reading the updated
 # GL history (Controller.law_state: no copy of the history buffer per period, benchmarks/hlo_copies.py),
 # against the same code with law_state switched off (the old order: read, then write, and XLA's copy),
-# at window_sample 3 (the committed config), then 2 on the new code; then the held-out cost of the
-# results and of $PRIOR, and the copies left in the GPU's compiled value_and_grad.
+# at window_sample 3 (the committed config); the copies left in the GPU's compiled value_and_grad; then
+# window_sample 2 on the new code and the held-out cost of the results and of $PRIOR (S2=0: not these).
 # Out: $OUT/tune_gpu24_*.log (per-step times), gpu24_*.toml and .report.json (timing), heldout_gpu24.json,
 # hlo_copies_gpu.json.
 TAIL_DEFAULT=60; source benchmarks/gpu_common.sh
@@ -20,7 +20,8 @@ from tuning.tune import main; sys.exit(main(sys.argv[2:]))" $3 --config configs/
 export -f tune; export OUT
 TAIL=20 t ${L2:-150} bash -c "tune s3_new 3 new"
 TAIL=20 t ${L2:-150} bash -c "tune s3_old 3 old"
-[ "${S2:-1}" != 0 ] && TAIL=20 t ${L2:-150} bash -c "tune s2_new 2 new"
-TAIL=20 t ${L3:-150} python benchmarks/heldout.py --config configs/gpu.toml --json $OUT/heldout_gpu24.json configs/tune_init.toml $PRIOR /tmp/gpu24/gpu24_*.toml
+cmp -s /tmp/gpu24/gpu24_s3_new.toml /tmp/gpu24/gpu24_s3_old.toml && echo "s3 new/old: the same gain file" || diff /tmp/gpu24/gpu24_s3_new.toml /tmp/gpu24/gpu24_s3_old.toml
 [ "${HLO:-1}" != 0 ] && TAIL=45 t ${L4:-120} python benchmarks/hlo_copies.py --json $OUT/hlo_copies_gpu.json --top 40
+[ "${S2:-1}" != 0 ] && TAIL=20 t ${L2:-150} bash -c "tune s2_new 2 new"
+[ "${S2:-1}" != 0 ] && TAIL=20 t ${L3:-150} python benchmarks/heldout.py --config configs/gpu.toml --json $OUT/heldout_gpu24.json configs/tune_init.toml $PRIOR /tmp/gpu24/gpu24_*.toml
 true
