@@ -9,8 +9,8 @@ rematerialisation, truncated to windows of train.grad_window_s if > 0 (the whole
 of a long closed loop explodes: README, Tuning). The boundary layer tanh(s/phi) is annealed from phi_start to phi_end; the
 final gains are evaluated with the exact sign. A step whose loss or gradient is not finite, or in
 which a training rollout diverged, is rejected (not applied) and the learning rate for later steps
-is halved. Progress is printed every step; the optimiser state is checkpointed to OUT.ckpt.npz so
-that --resume continues to the same result. Outputs (written atomically, only at the end):
+is halved. Progress is printed every step; the optimiser state is checkpointed to OUT.ckpt.npz (every
+5 s, after the last step, and when the run is interrupted) so that --resume continues to the same result. Outputs (written atomically, only at the end):
 OUT (the gains, schema of configs/paper.toml), OUT minus .toml plus .report.md / .report.json /
 .loss.png (loss curve and held-out metrics of the tuned gains against the initial and the paper's
 gains, in both loop modes).
@@ -109,7 +109,21 @@ class Tuner:
         from marse_jax.sharding import batch_mesh
 
         self._replicated = NamedSharding(batch_mesh(), PartitionSpec())
-        self._update = jax.jit(lambda g, s, th: self.opt.update(g, s, th))
+
+        def train_step(theta, opt, k, phi, lr_scale):
+            """One step as one compiled program: the gradient at the step's key, the update, and
+            the acceptance test applied on the device (a rejected step returns theta and the
+            optimiser state unchanged). Eager, the norm, the test and the update were ~40 small
+            dispatches, ~4 ms a step on a 2-core CPU host (the host idle-times a GPU meanwhile)."""
+            (loss, (costs, ndiv)), grad = value_and_grad(theta, jax.random.fold_in(self.key, k), phi)
+            gnorm = optax.global_norm(grad)
+            ok = jnp.isfinite(loss) & jnp.isfinite(gnorm) & (ndiv == 0)
+            upd, opt1 = self.opt.update(grad, opt, theta)
+            theta1 = optax.apply_updates(theta, jax.tree.map(lambda u: u * lr_scale, upd))
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+            return keep(theta1, theta), keep(opt1, opt), (loss, gnorm, ndiv, ok)
+
+        self._train = jax.jit(train_step)
 
     def phi(self, step):
         t = self.cfg["train"]
@@ -121,25 +135,17 @@ class Tuner:
                 "history": []}
 
     def step(self, state):
-        import optax
-
         jax, jnp = self.jax, self.jnp
         k = state["step"]
-        key = jax.random.fold_in(self.key, k)
         # One placement for theta at every step (replicated over the devices): the first theta and
-        # the optimiser's outputs would otherwise differ in sharding, and each change recompiles.
-        theta = jax.device_put(state["theta"], self._replicated)
-        (loss, (costs, ndiv)), grad = self._vg(theta, key, self.jnp.asarray(self.phi(k)))
-        gnorm = float(optax.global_norm(grad))
-        ok = bool(jnp.isfinite(loss)) and bool(jnp.isfinite(gnorm)) and int(ndiv) == 0
-        rec = {"step": k, "loss": float(loss), "grad_norm": gnorm, "diverged": int(ndiv), "accepted": ok,
+        # the step's outputs would otherwise differ in sharding, and each change recompiles.
+        theta, opt = jax.device_put((state["theta"], state["opt"]), self._replicated)
+        theta, opt, out = self._train(theta, opt, jnp.asarray(k, jnp.uint32), jnp.asarray(self.phi(k)), jnp.asarray(state["lr_scale"]))
+        loss, gnorm, ndiv, ok = jax.device_get(out)  # the one wait for the device per step
+        ok = bool(ok)
+        rec = {"step": k, "loss": float(loss), "grad_norm": float(gnorm), "diverged": int(ndiv), "accepted": ok,
                "phi": self.phi(k)}
-        if ok:
-            upd, opt = self._update(grad, state["opt"], theta)
-            upd = jax.tree.map(lambda u: u * state["lr_scale"], upd)
-            state = {**state, "theta": optax.apply_updates(state["theta"], upd), "opt": opt}
-        else:
-            state = {**state, "lr_scale": state["lr_scale"] * 0.5}
+        state = {**state, "theta": theta, "opt": opt} if ok else {**state, "lr_scale": state["lr_scale"] * 0.5}
         state["history"] = state["history"] + [rec]
         state["step"] = k + 1
         return state, rec
@@ -341,6 +347,28 @@ def report_markdown(cfg, hist, evals, timing, args, baseline=None):
     return "\n".join(lines) + "\n"
 
 
+CHECKPOINT_S = 5.0  # the longest stretch of steps an interruption that Python cannot catch (SIGKILL) loses
+
+
+def _train_one(tuner, state, timing, done_at_start):
+    """One tuning step, timed (the first one apart: it includes the compile), with its progress line."""
+    t0 = time.perf_counter()
+    state, rec = tuner.step(state)
+    dt = time.perf_counter() - t0
+    n_done = state["step"] - done_at_start
+    if n_done == 1:
+        timing["first_step_s"] = dt
+        per = dt
+    else:
+        timing["steps_s"] += dt
+        per = timing["steps_s"] / (n_done - 1)
+    left = per * (tuner.steps - state["step"])
+    print(f"step {rec['step']:4d}/{tuner.steps}  loss {rec['loss']:.5g}  |grad| {rec['grad_norm']:.3g}  phi {rec['phi']:.3g}"
+          f"{'' if rec['accepted'] else '  REJECTED (' + str(rec['diverged']) + ' diverged)'}  {dt:.1f} s"
+          + ("  (includes compile)" if n_done == 1 else f"  ~{left:.0f} s left"), flush=True)
+    return state
+
+
 def main(argv=None):
     args = _parse(argv)
     from marse_jax.sharding import cpu_codegen_flags, use_all_cpu_cores
@@ -380,22 +408,19 @@ def main(argv=None):
               "(windows are rounded up to whole checkpoint blocks): every window is differentiated", flush=True)
     done_at_start = state["step"]
     timing = {"first_step_s": None, "steps_s": 0.0}  # the first step includes the compile
-    while state["step"] < tuner.steps:
-        t0 = time.perf_counter()
-        state, rec = tuner.step(state)
-        dt = time.perf_counter() - t0
-        n_done = state["step"] - done_at_start
-        if n_done == 1:
-            timing["first_step_s"] = dt
-            per = dt
-        else:
-            timing["steps_s"] += dt
-            per = timing["steps_s"] / (n_done - 1)
-        left = per * (tuner.steps - state["step"])
-        print(f"step {rec['step']:4d}/{tuner.steps}  loss {rec['loss']:.5g}  |grad| {rec['grad_norm']:.3g}  phi {rec['phi']:.3g}"
-              f"{'' if rec['accepted'] else '  REJECTED (' + str(rec['diverged']) + ' diverged)'}  {dt:.1f} s"
-              + ("  (includes compile)" if n_done == 1 else f"  ~{left:.0f} s left"), flush=True)
-        save_checkpoint(ckpt, tuner, state, fingerprint)  # every step: a few kB, atomic
+    saved_at = time.perf_counter()
+    try:
+        while state["step"] < tuner.steps:
+            state = _train_one(tuner, state, timing, done_at_start)
+            # checkpoint at most every CHECKPOINT_S and after the last step (an interrupt saves the last
+            # finished step below): np.savez and the history's JSON took ~6 ms, 1 % of a GPU's step
+            if state["step"] == tuner.steps or time.perf_counter() - saved_at >= CHECKPOINT_S:
+                save_checkpoint(ckpt, tuner, state, fingerprint)
+                saved_at = time.perf_counter()
+    except BaseException:
+        if state["step"] > done_at_start:
+            save_checkpoint(ckpt, tuner, state, fingerprint)  # the steps done so far, for --resume
+        raise
     gains = tuner.gains(state)
     final_table = {k: np.asarray(getattr(gains, k)) for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}
     if not all(np.isfinite(v).all() for v in final_table.values()):
