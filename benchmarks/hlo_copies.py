@@ -7,7 +7,8 @@ layout change in registers, not a memory copy), each with its shape, bytes, the 
 and how many times it runs per call: the product of the trip counts of the while loops around it
 (XLA's `known_trip_count`). Runs on any backend; the GPU's program is the one that matters.
 
-    python benchmarks/hlo_copies.py --config configs/gpu.toml [--seeds N] [--duration S] [--backend B] [--json FILE] [--hlo FILE.gz]
+    python benchmarks/hlo_copies.py --config configs/gpu.toml [--seeds N] [--duration S] [--grad-window S] [--backend B]
+        [--forward] [--no-law-state] [--json FILE] [--hlo FILE.gz]
 """
 import argparse
 import collections
@@ -90,6 +91,10 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, help="override train.seeds")
     ap.add_argument("--window-sample", type=int, help="override train.window_sample")
     ap.add_argument("--duration", type=float, help="override scenario.duration (s)")
+    ap.add_argument("--grad-window", type=float, help="override train.grad_window_s (0: the whole gradient)")
+    ap.add_argument("--forward", action="store_true", help="the batch loss alone, not its value_and_grad")
+    ap.add_argument("--no-law-state", action="store_true",
+                    help="the law read from the history before the update writes it (Controller.law_state off: the old order)")
     ap.add_argument("--backend", help="override scenario.backend")
     ap.add_argument("--json", help="write the rows here")
     ap.add_argument("--hlo", help="write the optimised HLO text here (gzip)")
@@ -109,13 +114,28 @@ def main(argv=None):
     cli += ["--seeds", str(a.seeds)] if a.seeds else []
     cli += ["--window-sample", str(a.window_sample)] if a.window_sample is not None else []
     cli += ["--duration", str(a.duration)] if a.duration else []
+    cli += ["--grad-window", str(a.grad_window)] if a.grad_window is not None else []
+    if a.no_law_state:
+        import marse_jax.controllers as C
+
+        for n in ("FPID", "NFSMC", "NCFPIDSMC"):
+            C.CONTROLLERS[n] = C.CONTROLLERS[n]._replace(law_state=None)
     cfg, table = load_config(_parse(cli))
     if a.backend:
         cfg["scenario"]["backend"] = a.backend
     tuner = Tuner(cfg, table)
     st = tuner.init_state()
     t0 = time.perf_counter()
-    txt = tuner._vg.lower(st["theta"], jax.random.PRNGKey(0), jnp.asarray(tuner.phi(0))).compile().as_text()
+    fn = tuner._vg
+    if a.forward:
+        import tuning.loss as L
+
+        def loss(theta, key, phi):
+            plants, keys, _ = L.draw(key, cfg["train"]["seeds"], tuner.sc)
+            return L.batch_loss(theta, tuner.base, plants, keys, phi, tuner.sc)[0]
+
+        fn = jax.jit(loss)
+    txt = fn.lower(st["theta"], jax.random.PRNGKey(0), jnp.asarray(tuner.phi(0))).compile().as_text()
     compile_s = time.perf_counter() - t0
     if a.hlo:
         with gzip.open(a.hlo, "wt") as f:
@@ -124,13 +144,13 @@ def main(argv=None):
     tot_n = sum(r["executions_per_call"] for r in rows)
     tot_b = sum(r["bytes_per_call"] for r in rows)
     print(f"{jax.devices()[0].device_kind}: compile {compile_s:.1f} s; {len(txt) / 1e6:.1f} MB of HLO; unfused copies per call: "
-          f"{tot_n} executions, {tot_b / 1e9:.3f} GB")
+          f"{tot_n} executions, {tot_b / 1e6:.2f} MB")
     for r in rows[:a.top]:
         print(f"{r['bytes_per_call'] / 1e6:10.1f} MB  {r['executions_per_call']:7d} x {r['bytes_each'] / 1e6:8.3f} MB  "
               f"{r['shape']:28s} {r['computation'][:60]}  {r['op_name'][-90:]}")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"device": jax.devices()[0].device_kind, "config": a.config, "seeds": cfg["train"]["seeds"],
+            json.dump({"device": jax.devices()[0].device_kind, "config": a.config, "argv": sys.argv[1:], "seeds": cfg["train"]["seeds"],
                        "window_sample": cfg["train"]["window_sample"], "backend": cfg["scenario"]["backend"],
                        "compile_s": compile_s, "executions_per_call": tot_n, "bytes_per_call": tot_b, "rows": rows}, f, indent=1)
 
