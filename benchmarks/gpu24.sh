@@ -20,7 +20,8 @@ from tuning.tune import main; sys.exit(main(sys.argv[2:]))" $3 --config configs/
 export -f tune; export OUT
 TAIL=20 t ${L2:-150} bash -c "tune s3_new 3 new"
 TAIL=20 t ${L2:-150} bash -c "tune s3_old 3 old"
-cmp -s /tmp/gpu24/gpu24_s3_new.toml /tmp/gpu24/gpu24_s3_old.toml && echo "s3 new/old: the same gain file" || diff /tmp/gpu24/gpu24_s3_new.toml /tmp/gpu24/gpu24_s3_old.toml
+gains() { sed -n '/^\[gains\]/,$p' /tmp/gpu24/gpu24_$1.toml; }  # the gains and the final loss, not the header naming the file
+diff <(gains s3_new) <(gains s3_old) && echo "s3 new/old: the same gains and final loss"
 [ "${HLO:-1}" != 0 ] && TAIL=45 t ${L4:-120} python benchmarks/hlo_copies.py --json $OUT/hlo_copies_gpu.json --top 40
 [ "${S2:-1}" != 0 ] && TAIL=20 t ${L2:-150} bash -c "tune s2_new 2 new"
 [ "${S2:-1}" != 0 ] && TAIL=20 t ${L3:-150} python benchmarks/heldout.py --config configs/gpu.toml --json $OUT/heldout_gpu24.json configs/tune_init.toml $PRIOR /tmp/gpu24/gpu24_*.toml
