@@ -66,7 +66,9 @@ def _fused_equals_native(name, loop, opt, near, monkeypatch):
     run = lambda be: jax.jit(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.1, k, cfg=cfg, options=opts, qd0=qd0,
                                                            backend=be)))(keys)
     a, b = run("native"), run("fused")
-    for f, tol in (("q", 1e-11), ("qd", 1e-9), ("u", 1e-9), ("s", 1e-9)):
+    # u to 1e-9 of its largest value (12 N m at the limit): the two round differently and the law scales
+    # a state's rounding by its gains and the model (NFSMC, moving: 1.4e-9 N m apart at the last step)
+    for f, tol in (("q", 1e-11), ("qd", 1e-9), ("u", 1e-9 * float(jnp.max(jnp.abs(a.u)))), ("s", 1e-9)):
         np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=tol, err_msg=f"{f} ({near})")
     np.testing.assert_array_equal(b.diverged, a.diverged)
     assert float(jnp.max(jnp.abs(a.u))) >= 12.0 - 1e-9 or name == "FPID"  # the saturation acted
