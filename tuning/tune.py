@@ -114,7 +114,7 @@ class Tuner:
             """One step as one compiled program: the gradient at the step's key, the update, and
             the acceptance test applied on the device (a rejected step returns theta and the
             optimiser state unchanged). Eager, the norm, the test and the update were ~40 small
-            dispatches, ~4 ms a step on a 2-core CPU host (the host idle-times a GPU meanwhile)."""
+            dispatches, ~3 ms a step on a 2-core CPU host, while a GPU waits (benchmarks/step_overhead.py)."""
             (loss, (costs, ndiv)), grad = value_and_grad(theta, jax.random.fold_in(self.key, k), phi)
             gnorm = optax.global_norm(grad)
             ok = jnp.isfinite(loss) & jnp.isfinite(gnorm) & (ndiv == 0)
@@ -413,7 +413,7 @@ def main(argv=None):
         while state["step"] < tuner.steps:
             state = _train_one(tuner, state, timing, done_at_start)
             # checkpoint at most every CHECKPOINT_S and after the last step (an interrupt saves the last
-            # finished step below): np.savez and the history's JSON took ~6 ms, 1 % of a GPU's step
+            # finished step below): np.savez and the history's JSON take 2-6 ms, ~1 % of a GPU's step
             if state["step"] == tuner.steps or time.perf_counter() - saved_at >= CHECKPOINT_S:
                 save_checkpoint(ckpt, tuner, state, fingerprint)
                 saved_at = time.perf_counter()
