@@ -3,12 +3,16 @@
 Every controller is a pair of pure functions over its own state pytree:
 
 * ``init(nominal, gains, h, options, e0, ed0) -> state``
-* ``law(state, gains, ctx, options, h) -> (AffineLaw, s)``: the torque as an affine function of
+* ``law(state, gains, ctx, options, h) -> (AffineLaw, Surface)``: the torque as an affine function of
   the error at the instant the law is evaluated,
       u = u_bar + K_e e + K_ed de/dt + M(theta) a + C(theta, theta_dot) theta_dot + G(theta),
       a = a_bar + A_e * e + A_ed * de/dt   (elementwise; the model part, absent for model-free laws),
   where u_bar and a_bar hold everything else (the GL history before this instant, nonlinear
-  switching terms, the reference), and s is the sliding variable (zeros for laws without one).
+  switching terms, the reference), and the sliding variable as an affine function of the error at
+  that same instant, s = s_bar + S_e e + S_ed de/dt (:class:`Surface`; zeros for laws without one).
+  The switching term reads ``ctx.s`` when the caller gives it (the continuous-time loop, whose
+  history is aligned one sample ahead of ``ctx.e``; :mod:`marse_jax.loop`), else the surface at
+  (``ctx.e``, ``ctx.ed``).
   The model part is kept as an acceleration so that the sampled-data loop evaluates it with one
   Newton-Euler pass (M a + b = ID(theta, theta_dot, a)) and never forms M. Writing the law this way lets the same controller run in the two loop
   modes of :mod:`marse_jax.loop`: sampled-data evaluates it at the measured error, the
@@ -136,6 +140,31 @@ class LawContext(NamedTuple):
     e: jax.Array  # (7,) the error used for nonlinear terms (current sample)
     ed: jax.Array  # (7,) its derivative
     F: jax.Array  # (7,) nominal friction F(theta_dot) of the controller's model
+    s: jax.Array | None = None  # (7,) the sliding variable at the instant of e, ed when the caller has it
+    # (the continuous loop: computed when e was solved for); None: the surface at (e, ed) from the history
+
+
+class Surface(NamedTuple):
+    """The sliding variable as an affine function of the error at the instant whose GL history the law
+    read: s = s_bar + S_e e + S_ed de/dt (eq 6: s_bar = alpha (GL sum of the earlier samples) +
+    lambda int e^2 sign(e), S_e = alpha h^-mu w_0, S_ed = 1). All zeros for laws without a surface."""
+
+    s_bar: jax.Array  # (7,)
+    S_e: jax.Array  # (7,)
+    S_ed: jax.Array  # (7,)
+
+    def at(self, e, ed):
+        return self.s_bar + self.S_e * e + self.S_ed * ed
+
+
+def _no_surface(e):
+    z = jnp.zeros_like(e)
+    return Surface(z, z, z)
+
+
+def _switched(surface: Surface, ctx: LawContext):
+    """The s the switching term reads: ``ctx.s`` when given, else the surface at (ctx.e, ctx.ed)."""
+    return surface.at(ctx.e, ctx.ed) if ctx.s is None else ctx.s
 
 
 class AffineLaw(NamedTuple):
@@ -291,10 +320,11 @@ def _fpid_affine(st, gains, hist):
     return u_bar, k
 
 
-def _surface(st, gains, ctx, options, hist_surf):
-    """s of eq (6) at the context's error: de/dt + alpha D^mu e + lambda int e^2 sign(e)."""
-    d_mu = hist_surf + st.head[:, 3] * ctx.e
-    return ctx.ed + gains.alpha * d_mu + gains.lam * st.integral
+def _surface(st, gains, hist_surf):
+    """s of eq (6), de/dt + alpha D^mu e + lambda int e^2 sign(e), at the instant of the sample the
+    history's sums are aligned with (the next one pushed): D^mu e = hist_surf + h^-mu w_0 e there, and
+    the integral is the rectangle rule over the samples before it."""
+    return Surface(gains.alpha * hist_surf + gains.lam * st.integral, gains.alpha * st.head[:, 3], jnp.ones_like(hist_surf))
 
 
 def _nfsmc_accel(st, gains, ctx, options, hist):
@@ -322,12 +352,12 @@ def _fractional_controller(name, use_fpid, use_nfsmc):
         if use_fpid:
             ub, ke = _fpid_affine(st, gains, hist)
             u_bar, K_e = u_bar + ub, K_e + ke
-        s = _surface(st, gains, ctx, options, hist_surf)
+        surface = _surface(st, gains, hist_surf)
         if not use_nfsmc:
-            return AffineLaw(u_bar, K_e, jnp.zeros_like(K_e)), s
+            return AffineLaw(u_bar, K_e, jnp.zeros_like(K_e)), surface
         a_bar, A_e, F = _nfsmc_accel(st, gains, ctx, options, hist)
-        u_bar = u_bar + F + gains.ks * switch(s, options)  # eq (22)
-        return AffineLaw(u_bar, K_e, jnp.zeros_like(K_e), a_bar, A_e, jnp.zeros_like(A_e)), s
+        u_bar = u_bar + F + gains.ks * switch(_switched(surface, ctx), options)  # eq (22)
+        return AffineLaw(u_bar, K_e, jnp.zeros_like(K_e), a_bar, A_e, jnp.zeros_like(A_e)), surface
 
     def update(st, gains, e, h, options):
         return fractional_update(st, e, h)
@@ -364,7 +394,7 @@ def _pid():
     def law(st, gains, ctx, options, h):
         u_bar = gains.ki * st.integral
         K_e = gains.kp + gains.ki * h  # (diagonal) the rectangle rule includes the newest sample
-        return AffineLaw(u_bar, K_e, gains.kd), jnp.zeros_like(ctx.e)
+        return AffineLaw(u_bar, K_e, gains.kd), _no_surface(ctx.e)
 
     def update(st, gains, e, h, options):
         return IntegralState(st.integral + h * e)
@@ -381,7 +411,7 @@ def _computed_torque():
     def law(st, gains, ctx, options, h):
         u_bar = ctx.F if options.model_friction else jnp.zeros_like(ctx.F)
         Z = jnp.zeros(N_JOINTS, ctx.e.dtype)
-        return AffineLaw(u_bar, Z, Z, ctx.rdd, gains.kp, gains.kd), jnp.zeros_like(ctx.e)
+        return AffineLaw(u_bar, Z, Z, ctx.rdd, gains.kp, gains.kd), _no_surface(ctx.e)
 
     def update(st, gains, e, h, options):
         return st
@@ -396,10 +426,10 @@ def _classical_smc():
         return IntegralState(jnp.zeros(N_JOINTS, e0.dtype))
 
     def law(st, gains, ctx, options, h):
-        s = ctx.ed + gains.lam * ctx.e
-        u_bar = (ctx.F if options.model_friction else jnp.zeros_like(ctx.F)) + gains.ks * switch(s, options)
         Z = jnp.zeros(N_JOINTS, ctx.e.dtype)
-        return AffineLaw(u_bar, Z, Z, ctx.rdd, jnp.zeros_like(ctx.e), gains.lam), s
+        surface = Surface(Z, gains.lam + Z, jnp.ones_like(Z))  # s = de/dt + lambda e
+        u_bar = (ctx.F if options.model_friction else jnp.zeros_like(ctx.F)) + gains.ks * switch(_switched(surface, ctx), options)
+        return AffineLaw(u_bar, Z, Z, ctx.rdd, jnp.zeros_like(ctx.e), gains.lam), surface
 
     def update(st, gains, e, h, options):
         return st

@@ -9,9 +9,18 @@ error):
   implicitly, together with the plant's acceleration, in one linearly-implicit Euler step:
       (M/h + h K_e + K_ed) v_{k+1} = M v_k / h + u_bar + K_e (r_{k+1} - q_k) + K_ed rd_{k+1}
                                      - C v_k - G - F(v_k) - E_k,       q_{k+1} = q_k + h v_{k+1}
-  with M, C, G of the plant at (q_k, v_k) and the nonlinear parts of the law (sign(s),
-  e^2 sign(e), the model terms) at step k. One 7x7 solve per step, as for forward dynamics.
-  It converges as h shrinks. No saturation or backlash (not smooth; use the sampled mode).
+  The affine part is evaluated at t_{k+1}: the GL sums D^mu e, D^-mu e, D^{mu+1} e over the samples
+  e_{k+1}, e_k, ... (the history holds e_0 .. e_k, the newest weight multiplies the unknown e_{k+1}),
+  with the reference at t_{k+1}. Everything evaluated explicitly is taken at the one instant t_k:
+  the sliding variable s(t_k) = de/dt_k + alpha D^mu e(t_k) + lambda int_0^{t_k} e^2 sign(e)
+  (its own GL sum over e_k, e_{k-1}, ..., computed when e_k was solved for and carried to this
+  step), the switching K_s sign(s(t_k)), lambda e_k^2 sign(e_k), the nominal model M, C, G, F at
+  (q_k, v_k), and the plant's M, C, G, F and the disturbance. The logged s is s(t_{k+1}) at the
+  logged time; the logged u is the torque of the step (its affine part at t_{k+1}). Lagging the
+  explicit terms by one step keeps the scheme first-order accurate in h (observed order at the
+  paper's gains: results/paper/README.md), like the GL sums and the integral's rectangle rule.
+  One 7x7 solve per step, as for forward dynamics. No saturation or backlash (not smooth; use the
+  sampled mode).
 * ``mode="sampled"`` -- what a real exoskeleton runs: the controller samples the measured state
   (the encoder behind the backlash play operator) at ``control_rate``, its torque is saturated and
   held, and the plant is integrated with RK4 at ``control_rate * substeps``.
@@ -130,8 +139,23 @@ def _bad(q, qd, cfg: LoopConfig):
     return jnp.any(badness > 1.0), jnp.argmax(badness)
 
 
-def _context(nominal: ArmParams, q, qd, r, rd, rdd):
-    F = plant.joint_friction(nominal, qd)
+class LoopState(NamedTuple):
+    """What the loop carries from one step (control period) to the next."""
+
+    q: jax.Array  # (7,) joint angles
+    v: jax.Array  # (7,) joint velocities
+    y: jax.Array  # (7,) sampled: the encoder reading behind the backlash; continuous: unused (q)
+    s: jax.Array  # (7,) continuous: the sliding variable at the current instant t_k; sampled: unused
+    ctrl: list  # the controller state's leaves that change every step
+    diverged: jax.Array  # () bool
+    diverged_time: jax.Array  # () s
+    diverged_joint: jax.Array  # () int
+
+
+def _context(nominal: ArmParams, q, qd, r, rd, rdd, friction_smooth=0.0):
+    """The law's inputs at the state (q, qd); the nominal friction's Coulomb sign is smoothed as the
+    plant's is (``LoopConfig.friction_smooth``), so a smoothed training loss is smooth throughout."""
+    F = plant.joint_friction(nominal, qd, friction_smooth)
     return LawContext(r=r, rd=rd, rdd=rdd, e=r - q, ed=rd - qd, F=F)
 
 
@@ -251,9 +275,13 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     r0, rd0, _ = reference(jnp.asarray(0.0, dt))
     e0, ed0 = r0 - q, rd0 - v
     st = controller.init(nominal, gains, h, options, e0, ed0)
+    s0 = jnp.zeros(N_JOINTS, dt)
     if cfg.mode == "continuous":
         _check_continuous_plant(plant_params)
-        st = controller.update(st, gains, e0, h, options)  # e_0 enters the history
+        # s(t_0) from the empty history, then e_0 enters the history
+        s0 = controller.law(st, gains, _context(nominal, q, v, r0, rd0, reference(jnp.asarray(0.0, dt))[2], cfg.friction_smooth),
+                            options, h)[1].at(e0, ed0)
+        st = controller.update(st, gains, e0, h, options)
         step = _continuous_step
     else:
         step = _sampled_step
@@ -278,7 +306,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         its = {"const": iter(consts), "dyn": iter(dyn), "block": iter(blockvals)}
         return jax.tree.unflatten(treedef, [next(its[c]) for c in kind])
 
-    carry0 = (q, v, q, split(st), jnp.array(False), jnp.array(jnp.inf, dt), jnp.array(-1))
+    carry0 = LoopState(q, v, q, s0, split(st), jnp.array(False), jnp.array(jnp.inf, dt), jnp.array(-1))
     # The steps run: with blocks, a first (shorter) block in the continuous mode -- it pushed e_0
     # before the loop and blocks are counted in samples pushed; then whole blocks (of b steps, or
     # of checkpoint_every rounded up to b), the last one padded past the end.
@@ -292,9 +320,10 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         opts = options._replace(phi=phi)
 
         def body(carry, k, blockvals=()):
-            q, v, y, dyn, div, t_div, j_div = carry
+            q, v, y, s, dyn, div, t_div, j_div = carry
             st = merge(dyn, blockvals, consts)
-            (q1, v1, y1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, opts, k, q, v, y, st, mjx_model, disturbance_scale, backend)
+            (q1, v1, y1, s1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, opts, k, q, v, y, s, st,
+                                              mjx_model, disturbance_scale, backend)
             bad, joint = _bad(q1, v1, cfg)
             new_div = bad & ~div
             t_now = out[0]
@@ -305,17 +334,16 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
             # Only the plant state is frozen. The controller state is not: it stays finite (it is
             # updated from the last finite state), and a select over it would touch every leaf every
             # step and, under vmap, give the batch axis to whatever it selects.
-            q1, v1, y1 = keep((q1, v1, y1), (q, v, y))
+            q1, v1, y1, s1 = keep((q1, v1, y1, s1), (q, v, y, s))
             # Once diverged, report the frozen last finite state (no torque, no surface).
             r = out[3]
             frozen = (t_now, q, v, r, r - q, jnp.zeros_like(q), jnp.zeros_like(q))
             out = keep(out, frozen)
-            return (q1, v1, y1, split(st1), div, t_div, j_div), out
+            return LoopState(q1, v1, y1, s1, split(st1), div, t_div, j_div), out
 
         def flush(carry, blockvals):
-            q, v, y, dyn, *flags = carry
-            st = controller.flush(merge(dyn, blockvals, consts), gains, h, opts)
-            return (q, v, y, split(st), *flags), pick(st, "block")
+            st = controller.flush(merge(carry.ctrl, blockvals, consts), gains, h, opts)
+            return carry._replace(ctrl=split(st)), pick(st, "block")
 
         def run(carry, ks):
             """The steps ``ks`` (a multiple of b of them when b > 0), flushing after every b; with
@@ -385,7 +413,8 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         carry, o = segment(carry, head + jnp.arange(n_run - head))
         parts.append(o)
     outs = tuple(jnp.concatenate(xs)[:n] if len(xs) > 1 else xs[0][:n] for xs in zip(*parts))
-    (_, _, _, _, div, t_div, j_div) = carry[0] if b else carry
+    final = carry[0] if b else carry
+    div, t_div, j_div = final.diverged, final.diverged_time, final.diverged_joint
     if n_run != n:  # padded steps ran past the end: the flags without them
         div, t_div, j_div = _flags_until(outs, n, cfg, t_div, j_div, div)
     t, qs, vs, rs, es, us, ss = outs
@@ -514,14 +543,16 @@ def _flags_until(outs, n, cfg, t_div, j_div, div):
     return div & keep, jnp.where(keep, t_div, jnp.inf), jnp.where(keep, j_div, -1)
 
 
-def _continuous_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0, backend="native"):
+def _continuous_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, s, st, mjx_model=None, dscale=1.0, backend="native"):
+    """One implicit step t_k -> t_{k+1} (the module's docstring); ``s`` is s(t_k), ``st`` holds e_0 .. e_k."""
     h = cfg.h
     dt = q.dtype
     t1 = (k + 1).astype(dt) * h
     r1, rd1, rdd1 = reference(t1)
     r0, rd0, rdd0 = reference(k.astype(dt) * h)
-    ctx = _context(nominal, q, v, r1, rd1, rdd1)._replace(e=r0 - q, ed=rd0 - v)
-    law, s = controller.law(st, gains, ctx, options, h)
+    # the explicit terms at t_k: e_k, de/dt_k, F(v_k) and the carried s(t_k); the reference at t_{k+1}
+    ctx = _context(nominal, q, v, r1, rd1, rdd1, cfg.friction_smooth)._replace(e=r0 - q, ed=rd0 - v, s=s)
+    law, surface = controller.law(st, gains, ctx, options, h)  # the history's sums aligned with e_{k+1}
     # the model part multiplied out, K_e and K_ed as matrices (the implicit step needs them so)
     model = dynamics.dynamics_terms(nominal, q, v) if law.a_bar is not None else (None, None)
     law = law.resolve(*model)
@@ -539,11 +570,12 @@ def _continuous_step(plant_params, nominal, controller, gains, reference, noise,
     q1 = q + h * v1
     e1, ed1 = r1 - q1, rd1 - v1
     u = law.at(e1, ed1)
+    s1 = surface.at(e1, ed1)  # s(t_{k+1}): the GL sum over e_{k+1}, e_k, ..., the integral up to t_{k+1}
     st1 = controller.update(st, gains, e1, h, options)
-    return (q1, v1, q1, st1), (t1, q1, v1, r1, e1, u, s)
+    return (q1, v1, q1, s1, st1), (t1, q1, v1, r1, e1, u, s1)
 
 
-def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, st, mjx_model=None, dscale=1.0, backend="native"):
+def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cfg, options, k, q, v, y, s, st, mjx_model=None, dscale=1.0, backend="native"):
     T = cfg.h
     dt = q.dtype
     tk = k.astype(dt) * T
@@ -553,8 +585,8 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
         from .pallas_loop import control_period as period
     else:
         period = _control_period
-    q1, v1, y, st1, u, s = period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model, backend)
-    return (q1, v1, y, st1), (tk, q, v, r, r - q, u, s)
+    q1, v1, y, st1, u, s_k = period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model, backend)
+    return (q1, v1, y, s, st1), (tk, q, v, r, r - q, u, s_k)
 
 
 def _control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model=None, backend="native"):
@@ -565,14 +597,15 @@ def _control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd
     whose reverse mode is this function's)."""
     T = cfg.h
     y = plant.backlash(y, q, plant_params.backlash)  # the encoder reading
-    ctx = _context(nominal, y, v, r, rd, rdd)
+    ctx = _context(nominal, y, v, r, rd, rdd, cfg.friction_smooth)
     # The update first, and the law read from the updated history where the controller can
     # (Controller.law_state: the same values, the new sample's slot weighing 0 in the law's sums).
     # The law's read of the history then depends on the write, so XLA updates the buffer in place;
     # read from the old state, the read and the write were unordered and XLA copied the whole
     # buffer (rollouts x 7 x GL block) every period to keep the old one (benchmarks/hlo_copies.py).
     st1 = controller.update(st, gains, ctx.e, T, options)
-    law, s = controller.law(st if controller.law_state is None else controller.law_state(st, st1), gains, ctx, options, T)
+    law, surface = controller.law(st if controller.law_state is None else controller.law_state(st, st1), gains, ctx, options, T)
+    s = surface.at(ctx.e, ctx.ed)
     # The model part M a + b in one Newton-Euler pass of the nominal model at the measured state.
     if backend == "ffi":
         from .ffi_plant import inverse_dynamics as model_id

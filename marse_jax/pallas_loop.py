@@ -103,7 +103,7 @@ def _period(x, plant: _Arm, nom: _Arm, consts, opt):
             z = [jnp.tanh(s[j] / c["phi"][j]) for j in J]
         else:
             z = [jnp.clip(s[j] / c["phi"][j], -1.0, 1.0) for j in J]
-        F = _friction(nom, v, 0.0) if opt["model_friction"] else None
+        F = _friction(nom, v, opt["smooth"]) if opt["model_friction"] else None
         u = [(u[j] + F[j] if F else u[j]) + c["ks"][j] * z[j] for j in J]
     if opt["fpid"]:
         u = [u[j] + c["K"][j] * e[j] for j in J]

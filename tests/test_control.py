@@ -64,7 +64,7 @@ def test_fractional_laws_match_hand_computation(name, eq8):
     u_nfsmc = u_eq + g["ks"] * np.sign(s_hand)
     expected = {"FPID": u_fpid, "NFSMC": u_nfsmc, "NCFPIDSMC": u_fpid + u_nfsmc}[name]
     np.testing.assert_allclose(u, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
-    np.testing.assert_allclose(s, s_hand, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(s.at(jnp.asarray(e_k), jnp.asarray(ed_k)), s_hand, rtol=1e-9, atol=1e-12)
 
 
 def test_baseline_laws_match_hand_computation():
