@@ -477,3 +477,29 @@ def test_parallel_windows_on_the_pallas_kernels_equal_the_compiled_plant_in_sequ
         a, b = np.asarray(getattr(g_par, f)), np.asarray(getattr(g_seq, f))
         assert np.max(np.abs(b)) > 0, f
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.max(np.abs(b)), err_msg=f"d/d{f}")
+
+
+def test_smoothed_training_loss_is_smooth_through_the_nominal_friction():
+    """With the plant's Coulomb sign smoothed (LoopConfig.friction_smooth) and the switching in its
+    boundary layer, the controller's nominal friction F(qd) follows the same smoothing, so the loss
+    has no jump where a measured velocity crosses 0. Placed exactly at the first sample (qd0 = 0,
+    the derivative taken in qd0 along a direction that moves every joint): with the nominal model's
+    exact sign the loss jumps by the effect of 2 F_c of torque for one period, and a central
+    difference there reads that jump over 2 eps."""
+    p = mj.etsmarse_params(torque_limit=np.full(7, np.inf), backlash=np.zeros(7))
+    nominal = mj.add_human_arm(p, 75.0)
+    cfg = R.LoopConfig(mode="sampled", h=1e-3, substeps=2, friction_smooth=0.05)
+    opts = C.ControlOptions(memory_s=0.02, sign="tanh", phi=0.2)
+    gains = C.make_gains(kp=40.0, ki=5.0, kd=2.0, mu=0.6, alpha=4.0, lam=2.0, ks=2.0)
+    ref = RF.sine(0.3, 2.0, 0.2)
+
+    def loss(qd0):
+        tr = R.rollout(p, nominal, C.NCFPIDSMC, gains, ref, 0.05, cfg=cfg, options=opts, q0=jnp.full(7, 0.2), qd0=qd0)
+        return jnp.sum(tr.e**2) + 1e-6 * jnp.sum(tr.u**2)
+
+    x, d = jnp.zeros(7), jnp.linspace(1.0, 2.0, 7)
+    g = float(jnp.dot(jax.jit(jax.grad(loss))(x), d))  # (the GL sums have reverse rules only)
+    f = jax.jit(loss)
+    for eps in (1e-4, 1e-5):
+        fd = (float(f(x + eps * d)) - float(f(x - eps * d))) / (2 * eps)
+        assert abs(g - fd) <= 1e-4 * abs(fd), f"eps = {eps}: derivative {g}, central difference {fd}"

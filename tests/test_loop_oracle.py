@@ -123,7 +123,8 @@ CASES = [(name, mode, block, frac) for name in ("FPID", "NFSMC", "NCFPIDSMC") fo
 
 @pytest.mark.parametrize("name,mode,block,fractional", CASES)
 def test_logged_surface_and_torque_equal_their_definitions(name, mode, block, fractional):
-    p = mj.ideal(mj.etsmarse_params())  # no saturation or backlash: u is the law's value, the encoder reads q
+    # friction (the model's F term), no saturation or backlash: u is the law's value, the encoder reads q
+    p = mj.etsmarse_params(torque_limit=np.full(7, np.inf), backlash=np.zeros(7))
     opts = C.ControlOptions(memory_s=MEMORY_S, gl_block=block, fractional=fractional, share_mu=False)
     cfg = R.LoopConfig(mode=mode, h=H, substeps=2, disturbance_sigma=0.5)
     gains = C.make_gains(**GAINS)
