@@ -13,7 +13,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 main: $(VENV)/.installed
-	$(VENV)/bin/marse-tune
+	$(VENV)/bin/marse-tune --force
 
 # Two pytest workers: a test's time is mostly XLA compiling on one core (~110 % CPU), so two workers
 # use both of CI's cores. TEST_WORKERS=0 runs in one process.
@@ -29,13 +29,13 @@ demo: $(VENV)/.installed
 
 # configs/gpu.toml's 10 s horizon on a CPU: truncated backpropagation (1 s windows) against the whole gradient
 tune10: $(VENV)/.installed
-	$(VENV)/bin/marse-tune --config configs/cpu10.toml --out results/tune10/window1.toml --no-baseline
-	$(VENV)/bin/marse-tune --config configs/cpu10.toml --grad-window 0 --out results/tune10/whole.toml --no-baseline
-	$(VENV)/bin/marse-tune --config configs/cpu10.toml --friction-smooth 0.01 --out results/tune10/window1_smooth.toml --no-baseline
-	$(VENV)/bin/marse-tune --config configs/cpu10_sample3.toml --out results/tune10/window1_sample3.toml --no-baseline
+	$(VENV)/bin/marse-tune --config configs/cpu10.toml --out results/tune10/window1.toml --no-baseline --force
+	$(VENV)/bin/marse-tune --config configs/cpu10.toml --grad-window 0 --out results/tune10/whole.toml --no-baseline --force
+	$(VENV)/bin/marse-tune --config configs/cpu10.toml --friction-smooth 0.01 --out results/tune10/window1_smooth.toml --no-baseline --force
+	$(VENV)/bin/marse-tune --config configs/cpu10_sample3.toml --out results/tune10/window1_sample3.toml --no-baseline --force
 
 paper: $(VENV)/.installed
-	$(VENV)/bin/marse-reproduce --out results/paper
+	$(VENV)/bin/marse-reproduce --out results/paper --force
 
 bench: $(VENV)/.installed
 	taskset -c 0 $(PY) benchmarks/plant.py --json results/bench/plant_cpu1core.json

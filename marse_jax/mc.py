@@ -289,7 +289,7 @@ def plot(out_dir, setup: Setup, res, draws, summary, seed, ranges, dtype):
 
 def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--gains", default="configs/tuned/default.toml", help="gain file (schema of configs/paper.toml)")
+    ap.add_argument("--gains", default="results/tuned/default.toml", help="gain file (schema of configs/paper.toml)")
     ap.add_argument("--controller", help="default: the gain file's")
     ap.add_argument("--seeds", type=int, default=256, help="number of draws")
     ap.add_argument("--duration", type=float, default=2.0, help="s per rollout")
@@ -311,7 +311,8 @@ def _parse(argv):
     ap.add_argument("--chunk", type=int, default=64, help="draws per device per chunk")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="results/mc/run")
+    ap.add_argument("--out", default="results/mc/run", help="output folder: built beside it, moved into place in one rename")
+    ap.add_argument("--force", action="store_true", help="replace --out if it exists and is not empty")
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
@@ -343,6 +344,30 @@ def _check(args):
         bad("gl-block", f"{args.gl_block} with --backend fused", "the fused kernel reads the GL sums in blocks: give --gl-block >= 1 (e.g. 64)")
     if args.backend in ("ffi", "pallas", "fused") and args.mode != "sampled":
         bad("backend", f"{args.backend} steps the sampled-data loop's plant", "use --mode sampled, or --backend native for the continuous mode")
+    if not (args.nominal_mass > 0 and math.isfinite(args.nominal_mass)):
+        bad("nominal-mass", f"{args.nominal_mass}", "give the controller model's body mass in kg, > 0")
+    if not (args.control_rate > 0 and math.isfinite(args.control_rate)):
+        bad("control-rate", f"{args.control_rate}", "give a controller rate in Hz, > 0")
+    if args.substeps < 1:
+        bad("substeps", f"{args.substeps}", "give at least 1 plant step per control period")
+    if not (args.memory > 0 and math.isfinite(args.memory)):
+        bad("memory", f"{args.memory}", "give a GL memory in s, > 0")
+    steps = args.duration * args.control_rate
+    if steps < 1:
+        bad("duration", f"{args.duration} s at {args.control_rate:g} Hz is less than one control period", "give a longer duration")
+    # memory preflight: a chunk's trajectories (t, q, qd, q_des, e, u, s: 43 numbers a step) and its GL history
+    width = 8 if args.dtype == "float64" else 4
+    need = args.chunk * (steps * 43 + 7 * 8 * args.memory * args.control_rate) * width
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > 0.5 * have:
+        bad("duration", f"{args.duration:g} s x {args.chunk} draws per chunk needs ~{need / 2**30:.1f} GiB, more than half of "
+            f"this machine's {have / 2**30:.0f} GiB", "shorten --duration or lower --chunk")
+    from .outputs import OutputError, check_folder
+
+    try:
+        check_folder(args.out, "--out", args.force)
+    except OutputError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def main(argv=None):
@@ -408,17 +433,17 @@ def main(argv=None):
         if summary[k] is not None and not np.all(np.isfinite(np.asarray(summary[k]["max"]))):
             print(f"marse-mc: non-finite {k} among non-diverged draws; nothing written", file=sys.stderr)
             raise SystemExit(1)
-    from tuning.config import atomic_write
+    from .outputs import staged_folder, write_file
 
-    os.makedirs(args.out, exist_ok=True)
     import io
 
-    buf = io.BytesIO()
-    np.savez(buf, **{f"draw_{k}": np.asarray(v) for k, v in draws._asdict().items()}, **{k: np.asarray(v) for k, v in res.items()})
-    atomic_write(os.path.join(args.out, "draws.npz"), buf.getvalue(), mode="wb")
-    if not args.no_plots:
-        plot(args.out, setup, res, draws, summary, args.seed, ranges, dtype)
-    atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=1))
+    with staged_folder(args.out) as tmp:  # draws, plots and summary together, or the old ones
+        buf = io.BytesIO()
+        np.savez(buf, **{f"draw_{k}": np.asarray(v) for k, v in draws._asdict().items()}, **{k: np.asarray(v) for k, v in res.items()})
+        write_file(os.path.join(tmp, "draws.npz"), buf.getvalue(), mode="wb")
+        if not args.no_plots:
+            plot(tmp, setup, res, draws, summary, args.seed, ranges, dtype)
+        write_file(os.path.join(tmp, "summary.json"), json.dumps(summary, indent=1))
     if not args.quiet:
         r = summary["rmse"]
         print(f"diverged {summary['diverged']}/{summary['n']}"

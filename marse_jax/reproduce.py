@@ -7,16 +7,17 @@ friction, no saturation, no backlash (the paper gives neither); the controller's
 arm (eq 10 with the nominal F). Writes, per mode, figures in the manner of the paper's Figs 3-7 and
 `metrics.json`; with `--mode both` (default) a README.md that checks the paper's claims one by one.
 
-    marse-reproduce --out results/paper [--duration 10] [--mode both|continuous|sampled]
+    marse-reproduce --out results/paper [--force] [--duration 10] [--mode both|continuous|sampled]
+
+The output folder is built beside ``--out`` and moved into place in one rename; an existing,
+non-empty ``--out`` is replaced only with ``--force``.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import shutil
 import sys
-import tempfile
 import time
 
 CONTROLLER_NAMES = ("NCFPIDSMC", "NFSMC", "FPID")
@@ -77,6 +78,47 @@ def run_mode(mode: str, duration: float, log=print, backend="native"):
     return trajs, entries
 
 
+STEP_STUDY_H_S = (2e-3, 1e-3, 5e-4, 2.5e-4)
+
+
+def step_study(duration: float, log=print):
+    """Continuous mode, paper gains, no disturbance: NCFPIDSMC, NFSMC and FPID at each step of
+    STEP_STUDY_H_S. Per run: RMSE and max |e| over the last second per joint; per pair of
+    successive steps, the largest difference of the joint angles on the coarsest step's grid; and
+    the observed order log2(d(h, h/2) / d(h/2, h/4)) from each three successive steps."""
+    import jax
+    import numpy as np
+
+    import marse_jax as mj
+    from marse_jax import references as RF
+
+    plant, nominal = _scenario_params()
+    coarse = STEP_STUDY_H_S[0]
+    out = {}
+    for name in CONTROLLER_NAMES:
+        ctrl = mj.get_controller(name)
+        runs, grids = [], []
+        for h in STEP_STUDY_H_S:
+            cfg = mj.LoopConfig(mode="continuous", h=h)
+            t0 = time.perf_counter()
+            tr = jax.tree.map(np.asarray, jax.jit(lambda pl, nom, g: mj.rollout(pl, nom, ctrl, g, RF.sine(), duration, cfg=cfg))(
+                plant, nominal, mj.paper_gains()))
+            entry = _entry(tr)
+            runs.append({"h_s": h, "diverged": entry["diverged"], "diverged_time": entry["diverged_time"],
+                         "diverged_joint": entry["diverged_joint"], "rmse": entry["rmse"],
+                         "max_abs_error_last_1s": entry["max_abs_error_last_1s"], "peak_torque": entry["peak_torque"]})
+            every = int(round(coarse / h))  # the log holds t_1 .. t_n: t = coarse * m at index every * m - 1
+            grids.append(None if tr.diverged else tr.q[every - 1 :: every])
+            log(f"[step study] {name:10s} h = {h * 1e3:g} ms: " + (f"diverged at t = {tr.diverged_time:.4f} s" if tr.diverged else
+                f"max |e| last 1 s {np.array2string(entry['max_abs_error_last_1s'], precision=2)}") + f"  ({time.perf_counter() - t0:.1f} s)")
+        diffs = [None if a is None or b is None else float(np.abs(a - b).max()) for a, b in zip(grids, grids[1:])]
+        orders = [None if d1 is None or d2 is None or d2 == 0 else float(np.log2(d1 / d2)) for d1, d2 in zip(diffs, diffs[1:])]
+        out[name] = {"runs": runs, "max_q_difference": [{"h_s": STEP_STUDY_H_S[i], "h2_s": STEP_STUDY_H_S[i + 1], "rad": d}
+                                                          for i, d in enumerate(diffs)],
+                     "observed_order": orders}
+    return {"duration_s": duration, "h_s": list(STEP_STUDY_H_S), "disturbance": None, "controllers": out}
+
+
 SWEEP_RATES_HZ = (1e3, 1e4, 1e5)
 SWEEP_DURATION_S = 0.02
 
@@ -134,6 +176,8 @@ def _jsonable(d):
 
     if isinstance(d, dict):
         return {k: _jsonable(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_jsonable(v) for v in d]
     if isinstance(d, np.ndarray):
         v = d.tolist()
         return [None if (isinstance(x, float) and not np.isfinite(x)) else x for x in v] if d.ndim == 1 else v
@@ -208,10 +252,12 @@ def scenario_dict(mode, duration):
     }
 
 
-def write_mode(outdir, mode, duration, trajs, entries, sweep=None):
+def write_mode(outdir, mode, duration, trajs, entries, sweep=None, study=None):
     os.makedirs(outdir, exist_ok=True)
     plot_mode(trajs, mode, outdir)
     doc = {"scenario": scenario_dict(mode, duration), "mode": mode, "controllers": _jsonable(entries)}
+    if study is not None:
+        doc["step_study"] = _jsonable(study)
     if sweep is not None:
         doc["rate_sweep"] = {"controller": "NCFPIDSMC", "duration_s": SWEEP_DURATION_S, "memory_s": SWEEP_DURATION_S, "runs": sweep}
     with open(os.path.join(outdir, "metrics.json"), "w") as f:
@@ -239,11 +285,21 @@ def claims_readme(docs, duration) -> str:
         "Note: sin(t) leaves Table 1's workspace (joints 1, 2, 4 go negative, joint 6 above 20 deg); the",
         "paper ignores that and so does this reproduction (the arm has no joint limits here).",
         "",
-        "Note on the continuous mode: from the paper's initial state (e(0) = 0 but de/dt(0) = 1 rad/s) the",
-        "D^{mu+1} e term of u_eq is an impulse at t = 0 (Grünwald-Letnikov = Riemann-Liouville with zero",
-        "history: D^2.5 of a ramp behaves like t^-1.5), so the first torque grows like 1/h and the limit",
-        "h -> 0 is delicate there; started on the reference velocity, the mode converges at a fitted order",
-        "of about 1.3 (tests/test_control.py::test_continuous_mode_converges_with_h).",
+        "The continuous mode's step (marse_jax/loop.py): the law's part affine in the new error (the K_p",
+        "term and every Grünwald-Letnikov sum, with the reference) at t_{k+1}, implicit; everything",
+        "evaluated explicitly at t_k: the sliding variable s(t_k) with its own GL sum over e_k, e_{k-1}, ...,",
+        "K_s sign(s), lambda e^2 sign(e), the model M, C, G, F. First-order accurate; the step-size study",
+        "below measures it. From the paper's initial state (e(0) = 0 but de/dt(0) = 1 rad/s) the D^{mu+1} e",
+        "term of u_eq is an impulse at t = 0 (GL = Riemann-Liouville with zero history: D^2.5 of a ramp",
+        "behaves like t^-1.5), so the first torque, and with it every peak-torque figure, grows like 1/h.",
+        "",
+        "Correction: this reproduction once reported that NCFPIDSMC does not converge and NFSMC diverges in",
+        "the continuous mode. That was a bug in this code, not the paper: the surface's GL sum was aligned",
+        "for the next, unknown sample, so the s in K_s sign(s) was s at no instant (offline, s_code - s(t_k)",
+        "= -alpha h^(1-mu) de/dt: positive velocity feedback). The numbers below are from the corrected code;",
+        "tests/test_loop_oracle.py holds the logged s and u to eqs 6 and 22-24 at every step, and an",
+        "independent NumPy/MuJoCo implementation of the same scenario gives the same NCFPIDSMC errors",
+        "(RMSE per joint within 2 % at h = 1 ms).",
         "",
     ]
     for mode, doc in docs.items():
@@ -268,12 +324,18 @@ def claims_readme(docs, duration) -> str:
         else:
             better = np.mean(g(nc, "rmse")) < np.mean(g(nf, "rmse"))
             claims.append(("NCFPIDSMC tracks better than NFSMC (Fig 3)", f"{verdict(better)}: mean RMSE {np.mean(g(nc, 'rmse')):.3g} vs {np.mean(g(nf, 'rmse')):.3g} rad"))
+        study = doc.get("step_study")
         for k, nm in ((nc, "NCFPIDSMC"), (nf, "NFSMC")):
             if c[k]["diverged"]:
                 claims.append((f"{nm}: tracking error converges to zero (Fig 4)", f"**does not hold**: diverged at t = {c[k]['diverged_time']:.4f} s (joint {c[k]['diverged_joint']})"))
             else:
                 m = max(g(k, "max_abs_error_last_1s"))
-                claims.append((f"{nm}: tracking error converges to zero (Fig 4)", f"{verdict(m < 1e-2)}: max |e| over the last second {m:.3g} rad (criterion < 0.01 rad)"))
+                text = f"{verdict(m < 1e-2)}: max |e| over the last second {m:.3g} rad (criterion < 0.01 rad)"
+                if study:
+                    runs = study["controllers"][nm]["runs"]
+                    text += ("; at h = " + ", ".join(f"{r['h_s'] * 1e3:g}" for r in runs) + " ms: " +
+                             ", ".join("diverged" if r["diverged"] else f"{max(r['max_abs_error_last_1s']):.2g}" for r in runs) + " rad")
+                claims.append((f"{nm}: tracking error converges to zero (Fig 4)", text))
         if not c[nc]["diverged"]:
             ov = max(g(nc, "overshoot"))
             if ov == 0 and max(g(nc, "max_abs_error_last_1s")) > 1e-2:
@@ -292,6 +354,42 @@ def claims_readme(docs, duration) -> str:
             rn = np.mean(g(ncd, "rmse")) / np.mean(g(nc, "rmse"))
             claims.append(("FPID is not robust against disturbances; NCFPIDSMC is (abstract)", f"{verdict(rf > rn)}: RMSE ratio with/without E(t): FPID {rf:.3g}, NCFPIDSMC {rn:.3g}"))
         lines += ["| the paper says | here |", "| --- | --- |"] + [f"| {a} | {b} |" for a, b in claims] + [""]
+        if study:
+            lines += [f"Step-size study (continuous mode, no disturbance, {study['duration_s']:g} s; `step_study` in "
+                      "`continuous/metrics.json`):", "",
+                      "| controller | h [ms] | RMSE per joint [rad] | max abs e, last 1 s [rad] | peak torque, max over joints [N m] |",
+                      "| --- | --- | --- | --- | --- |"]
+            for nm, st in study["controllers"].items():
+                for r in st["runs"]:
+                    if r["diverged"]:
+                        lines.append(f"| {nm} | {r['h_s'] * 1e3:g} | diverged at t = {r['diverged_time']:.4f} s (joint {r['diverged_joint']}) | | |")
+                    else:
+                        lines.append(f"| {nm} | {r['h_s'] * 1e3:g} | {fmt(r['rmse'])} | {fmt(r['max_abs_error_last_1s'])} | {max(r['peak_torque']):.3g} |")
+            lines += ["", "Convergence in h: the largest difference of the joint angles between successive steps (on the "
+                      "2 ms grid) and the observed order log2(d(h, h/2) / d(h/2, h/4)):", "",
+                      "| controller | " + " | ".join(f"d({d['h_s'] * 1e3:g}, {d['h2_s'] * 1e3:g} ms) [rad]" for d in next(iter(study["controllers"].values()))["max_q_difference"])
+                      + " | observed orders |", "| --- |" + " --- |" * (len(study["h_s"]))]
+            for nm, st in study["controllers"].items():
+                ds = " | ".join("n/a" if d["rad"] is None else f"{d['rad']:.2g}" for d in st["max_q_difference"])
+                os_ = ", ".join("n/a" if o is None else f"{o:.2f}" for o in st["observed_order"])
+                lines.append(f"| {nm} | {ds} | {os_} |")
+            lines.append("")
+            for nm, st in study["controllers"].items():
+                runs = [r for r in st["runs"] if not r["diverged"]]
+                if len(runs) < len(st["runs"]):
+                    lines.append(f"- {nm}: diverged at some step (table above).")
+                    continue
+                worst = max(max(r["max_abs_error_last_1s"]) for r in runs)
+                orders = [o for o in st["observed_order"] if o is not None]
+                if orders and min(orders) > 0.5:
+                    lines.append(f"- {nm}: converges in h (observed order {min(orders):.2f}-{max(orders):.2f}); "
+                                 f"max |e| over the last second at most {worst:.2g} rad at any step.")
+                else:
+                    ds = [d["rad"] for d in st["max_q_difference"]]
+                    lines.append(f"- {nm}: the joint angles at successive steps differ by {min(ds):.2g}-{max(ds):.2g} rad, "
+                                 f"not shrinking with h (the sliding motion's fine structure depends on the step); "
+                                 f"max |e| over the last second at most {worst:.2g} rad at any step.")
+            lines.append("")
         if "rate_sweep" in doc:
             rs = doc["rate_sweep"]["runs"]
             lines += [f"Controller-rate sweep (NCFPIDSMC, paper gains, {SWEEP_DURATION_S} s runs, GL memory {SWEEP_DURATION_S} s):", "",
@@ -310,39 +408,39 @@ def main(argv=None):
     cpu_codegen_flags()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
+    ap.add_argument("--force", action="store_true", help="replace --out if it exists and is not empty")
     ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10; the paper gives none)")
     ap.add_argument("--mode", choices=["both", "continuous", "sampled"], default="both")
+    ap.add_argument("--no-step-study", action="store_true",
+                    help="skip the continuous mode's step-size study (h = 2, 1, 0.5, 0.25 ms; ~5 min on 2 CPU cores)")
     ap.add_argument("--backend", choices=["native", "mjx"], default="native",
                     help="plant dynamics: our Newton-Euler (default) or MuJoCo MJX on the same MJCF")
     args = ap.parse_args(argv)
     if not (args.duration > 0 and args.duration <= 600):
         ap.error(f"--duration must be in (0, 600] s, got {args.duration}")
+    from .outputs import OutputError, check_folder, staged_folder
+
+    try:
+        check_folder(args.out, "--out", args.force)
+    except OutputError as exc:
+        print(f"marse-reproduce: {exc}", file=sys.stderr)
+        raise SystemExit(2)
     import jax
 
     jax.config.update("jax_enable_x64", True)
     modes = ["continuous", "sampled"] if args.mode == "both" else [args.mode]
     results = {m: run_mode(m, args.duration, backend=args.backend) for m in modes}
     sweep = rate_sweep() if "sampled" in modes else None
-    # Write everything into a temporary folder first, then move it into place: no half-written output.
-    parent = os.path.dirname(os.path.abspath(args.out)) or "."
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(dir=parent, prefix=".reproduce-")
-    try:
+    study = step_study(args.duration) if "continuous" in modes and not args.no_step_study else None
+    with staged_folder(args.out) as tmp:  # built beside --out, moved into place in one rename
         docs = {}
         for m in modes:
             sub = os.path.join(tmp, m) if args.mode == "both" else tmp
-            docs[m] = write_mode(sub, m, args.duration, *results[m], sweep=sweep if m == "sampled" else None)
+            docs[m] = write_mode(sub, m, args.duration, *results[m], sweep=sweep if m == "sampled" else None,
+                                 study=study if m == "continuous" else None)
         if args.mode == "both":
             with open(os.path.join(tmp, "README.md"), "w") as f:
                 f.write(claims_readme(docs, args.duration))
-        os.makedirs(args.out, exist_ok=True)
-        for name in os.listdir(tmp):
-            dst = os.path.join(args.out, name)
-            if os.path.isdir(dst):
-                shutil.rmtree(dst)
-            os.replace(os.path.join(tmp, name), dst)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     print(f"wrote {args.out}", file=sys.stderr)
 
 

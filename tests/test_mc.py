@@ -62,6 +62,11 @@ def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     (["--backend", "fused", "--gl-block", "0"], "--gl-block"),
     (["--backend", "fused", "--controller", "PID"], "--backend fused"),
     (["--gains", "/nonexistent.toml"], "does not exist"),
+    (["--nominal-mass", "-5"], "--nominal-mass"),
+    (["--control-rate", "0"], "--control-rate"),
+    (["--substeps", "0"], "--substeps"),
+    (["--memory", "0"], "--memory"),
+    (["--duration", "1e9"], "GiB"),
 ])
 def test_bad_arguments_are_refused_and_nothing_written(tmp_path, capsys, args, key):
     from marse_jax import mc
@@ -72,3 +77,17 @@ def test_bad_arguments_are_refused_and_nothing_written(tmp_path, capsys, args, k
     assert exc.value.code == 2
     assert key in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_an_existing_output_folder_is_kept_unless_forced(tmp_path, capsys):
+    from marse_jax import mc
+
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "summary.json").write_text("my summary")
+    with pytest.raises(SystemExit) as exc:
+        mc.main(["--out", str(out), "--seeds", "2"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0] and "--force" in err[0]
+    assert os.listdir(out) == ["summary.json"] and (out / "summary.json").read_text() == "my summary"

@@ -171,3 +171,22 @@ def test_window_sample_counts_the_windows_after_rounding_to_checkpoint_blocks(du
         args = tune._parse(["--config", "configs/gpu.toml"])
         text = tune.report_markdown(cfg, hist, {}, {"wall_s": 1.0, "first_step_s": 1.0, "steps_s": 0.0}, args)
         assert (f"3 of the {windows} parallel" in text) if windows > 3 else (f"every one of the {windows} parallel" in text)
+
+
+def test_output_paths_are_checked_before_the_work_and_nothing_is_replaced_unless_forced(tmp_path, capsys, monkeypatch):
+    init = _write(tmp_path, "init.toml", GOOD_GAINS)
+    cfg = _write(tmp_path, "my_scenario.toml", f'[train]\ninit = "{init}"\nsteps = 1\n')
+    mine = _write(tmp_path, "mine.toml", "my gains")
+    (tmp_path / "d.toml").mkdir()
+    _write(tmp_path, "r.report.md", "my report")
+    for out in (mine, str(tmp_path / "d.toml"), str(tmp_path / "init.toml" / "g.toml"), str(tmp_path / "g.txt"),
+                str(tmp_path / "r.toml")):
+        with pytest.raises(SystemExit) as exc:
+            tune.main(["--config", cfg, "--out", out])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--out" in err[0], err
+    assert open(mine).read() == "my gains" and (tmp_path / "r.report.md").read_text() == "my report"
+    # the default output is named after the config, under results/tuned/ of the working folder: never configs/
+    monkeypatch.chdir(tmp_path)
+    assert tune._parse(["--config", cfg]).out == os.path.join("results", "tuned", "my_scenario.toml")

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import tomllib
 
 import numpy as np
 
 from marse_jax.controllers import CONTROLLERS, GAIN_FIELDS
+from marse_jax.outputs import write_file as atomic_write  # noqa: F401  (one file, renamed into place)
 
 GAIN_KEYS = tuple(k for k in GAIN_FIELDS if k != "mu_s")
 MU_RANGE = (0.0, 2.0)  # open interval; D^{mu+1} then has an order in (1, 3)
@@ -231,17 +231,3 @@ def gain_file_text(controller: str, gains: dict, meta: dict | None = None, comme
         lines += ["", "[meta]"] + [f"{k} = {_toml_value(v)}" for k, v in meta.items()]
     return "\n".join(lines) + "\n"
 
-
-def atomic_write(path: str, data, mode="w"):
-    """Write to a temporary file beside ``path`` and rename it into place."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".")
-    try:
-        with os.fdopen(fd, mode) as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise

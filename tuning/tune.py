@@ -1,6 +1,6 @@
 """`marse-tune`: gradient-based gain tuning of the closed loop (the README's main job).
 
-    marse-tune [--config configs/default.toml] [--out configs/tuned/default.toml] [--steps N]
+    marse-tune [--config configs/default.toml] [--out results/tuned/default.toml] [--force] [--steps N]
                [--seeds N] [--duration S] [--dtype float32] [--grad-window S] [--friction-smooth W] [--resume]
 
 Adam (optax, with global-norm clipping and a cosine schedule) on log-gains; the gradient of the
@@ -10,10 +10,12 @@ of a long closed loop explodes: README, Tuning). The boundary layer tanh(s/phi) 
 final gains are evaluated with the exact sign. A step whose loss or gradient is not finite, or in
 which a training rollout diverged, is rejected (not applied) and the learning rate for later steps
 is halved. Progress is printed every step; the optimiser state is checkpointed to OUT.ckpt.npz (every
-5 s, after the last step, and when the run is interrupted) so that --resume continues to the same result. Outputs (written atomically, only at the end):
-OUT (the gains, schema of configs/paper.toml), OUT minus .toml plus .report.md / .report.json /
-.loss.png (loss curve and held-out metrics of the tuned gains against the initial and the paper's
-gains, in both loop modes).
+5 s, after the last step, and when the run is interrupted) so that --resume continues to the same result; it is removed after a successful run. Outputs (each
+written atomically, only at the end, the gain file last): OUT (the gains, schema of
+configs/paper.toml; default results/tuned/<config name>.toml), OUT minus .toml plus .report.md /
+.report.json / .loss.png (loss curve and held-out metrics of the tuned gains against the initial
+and the paper's gains, in both loop modes). Output paths are checked before any work; files that
+exist are replaced only with --force.
 """
 from __future__ import annotations
 
@@ -28,7 +30,8 @@ import time
 def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="configs/default.toml", help="tuning config (TOML)")
-    ap.add_argument("--out", default="configs/tuned/default.toml", help="gain file to write")
+    ap.add_argument("--out", help="gain file to write (default: results/tuned/<config name>.toml)")
+    ap.add_argument("--force", action="store_true", help="replace OUT and its report files if they exist")
     ap.add_argument("--steps", type=int, help="override train.steps")
     ap.add_argument("--seeds", type=int, help="override train.seeds")
     ap.add_argument("--seed", type=int, help="override train.seed (training draws, CMA-ES and held-out keys)")
@@ -43,7 +46,16 @@ def _parse(argv):
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt.npz")
     ap.add_argument("--no-report", action="store_true", help="skip the held-out evaluation (tests)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the CMA-ES baseline at equal rollout budget")
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    if args.out is None:
+        args.out = os.path.join("results", "tuned", os.path.splitext(os.path.basename(args.config))[0] + ".toml")
+    return args
+
+
+def output_paths(out: str) -> list:
+    """The files a run writes: the gain file and its report files beside it."""
+    stem = out[: -len(".toml")]
+    return [out, stem + ".report.json", stem + ".report.md", stem + ".loss.png"]
 
 
 def load_config(args):
@@ -65,8 +77,14 @@ def load_config(args):
     if name != cfg["scenario"]["controller"]:
         raise ConfigError(f"config key 'train.init': {init} holds gains of {name}, the scenario tunes "
                           f"{cfg['scenario']['controller']}; give a gain file of that controller")
-    if not args.out.endswith(".toml"):
-        raise ConfigError(f"--out {args.out!r}: the gain file must end in .toml")
+    from marse_jax.outputs import OutputError, check_file
+
+    try:
+        for i, path in enumerate(output_paths(args.out)):
+            check_file(path, "--out" if i == 0 else f"--out (its report file {os.path.basename(path)})", args.force,
+                       suffix=".toml" if i == 0 else None)
+    except OutputError as exc:
+        raise ConfigError(str(exc)) from None
     return cfg, table
 
 
@@ -252,11 +270,11 @@ def write_outputs(args, cfg, tuner, state, evals, timing, baseline=None):
               "tuned_gains": table, "cma_es": baseline}
     md = report_markdown(cfg, hist, evals, timing, args, baseline)
     png = loss_png(hist)
-    atomic_write(args.out, text)
     atomic_write(stem + ".report.json", json.dumps(report, indent=1, default=float))
     atomic_write(stem + ".report.md", md)
     if png is not None:
         atomic_write(stem + ".loss.png", png, mode="wb")
+    atomic_write(args.out, text)  # last: a gain file stands beside its own report
 
 
 def loss_png(hist):
@@ -455,6 +473,8 @@ def main(argv=None):
     wall = time.perf_counter() - t_start
     timing["wall_s"] = wall
     write_outputs(args, cfg, tuner, state, evals, timing, baseline)
+    if os.path.exists(ckpt):
+        os.remove(ckpt)  # the run is complete: nothing to resume
     print(f"marse-tune: wrote {args.out} ({wall:.0f} s)", flush=True)
 
 
