@@ -56,6 +56,9 @@ class Gains(NamedTuple):
 
 
 GAIN_FIELDS = Gains._fields
+GAIN_KEYS = tuple(k for k in GAIN_FIELDS if k != "mu_s")  # a gain file's [gains] (mu_s follows mu unless given)
+MU_RANGE = (0.0, 2.0)  # open: D^{mu+1} then has an order in (1, 3) and D^-mu is an integral
+MU_TUNE_RANGE = (0.05, 1.95)  # the tuner's log-odds map covers this open interval of mu (tuning/loss.py)
 
 
 def paper_gains(dtype=jnp.float64) -> Gains:
@@ -66,6 +69,9 @@ def paper_gains(dtype=jnp.float64) -> Gains:
 
 def make_gains(dtype=jnp.float64, **values) -> Gains:
     """Gains from keyword values (scalars or 7-vectors); ``mu_s`` defaults to ``mu``."""
+    unknown = sorted(set(values) - set(GAIN_FIELDS))
+    if unknown:
+        raise ValueError(f"make_gains: unknown gain(s) {unknown}; the gains are {list(GAIN_FIELDS)}")
     values.setdefault("mu_s", values.get("mu", 1.5))
     missing = [k for k in GAIN_FIELDS if k not in values]
     if missing:
@@ -463,10 +469,11 @@ def validate_gains(gains: Gains, controller: Controller | None = None) -> Gains:
             raise ValueError(f"gain {k!r} = {v} has a negative entry; gains must be >= 0")
     for k in ("mu", "mu_s"):
         v = jnp.asarray(getattr(gains, k))
-        if bool(jnp.any((v <= 0) | (v >= 2))):
+        lo, hi = MU_RANGE
+        if bool(jnp.any((v <= lo) | (v >= hi))):
             raise ValueError(
-                f"gain {k!r} = {v} is outside (0, 2): D^{{mu+1}} must stay an order in (1, 3) and "
-                "D^-mu an integral; choose 0 < mu < 2"
+                f"gain {k!r} = {v} is outside ({lo:g}, {hi:g}): D^{{mu+1}} must stay an order in (1, 3) and "
+                f"D^-mu an integral; choose {lo:g} < mu < {hi:g}"
             )
     return gains
 

@@ -38,6 +38,7 @@ def link_transforms(params: ArmParams, q):
 
     Table 2: frame i = frame i-1 . RotX(alpha_{i-1}) . TransX(a_{i-1}) . RotZ(theta_i) . TransZ(d_i).
     """
+    check_arm(params, q=q)
     th = q + params.theta_offset
     ca, sa = twist(params.alpha)
     ct, st = jnp.cos(th), jnp.sin(th)
@@ -153,8 +154,25 @@ def _scal(s, v):
     return tuple(_mul(s, c) for c in v)
 
 
+def check_arm(params: ArmParams, **vectors) -> None:
+    """At trace time (free under jit): ``params`` is a 7-joint arm and every named vector has shape
+    (7,); else ``ValueError`` naming the argument. Indexing a short vector would not fail (JAX clamps
+    indices): a 6-vector would silently give a 7-joint answer."""
+    for field, want in (("mass", (N_JOINTS,)), ("com", (N_JOINTS, 3)), ("inertia", (N_JOINTS, 3, 3)), ("alpha", (N_JOINTS,)),
+                        ("a", (N_JOINTS,)), ("d", (N_JOINTS,)), ("theta_offset", (N_JOINTS,))):
+        got = jnp.shape(getattr(params, field))
+        if got != want:
+            raise ValueError(f"params.{field} has shape {got}; this model is of a {N_JOINTS}-joint arm ({want}); "
+                             "build the parameters with etsmarse_params() or give every field for 7 joints")
+    for name, v in vectors.items():
+        if jnp.shape(v) != (N_JOINTS,):
+            raise ValueError(f"{name} has shape {jnp.shape(v)}; give one value per joint, shape ({N_JOINTS},) "
+                             "(for many states, jax.vmap the function)")
+
+
 def _links(params: ArmParams, q):
     """Per link: R_{i-1,i} (9-tuple), p_{i-1,i}, com, inertia (9-tuple), mass, as scalars."""
+    check_arm(params, q=q)
     th = q + params.theta_offset
     ct, st = jnp.cos(th), jnp.sin(th)
     ca, sa = twist(params.alpha)
@@ -344,7 +362,9 @@ def _stack_matrix(rows):
     return jnp.stack(jnp.broadcast_arrays(*flat)).reshape(len(rows), len(rows[0]), *jnp.shape(flat[0]))
 
 
-def _split(v):
+def _split(v, name="qd"):
+    if jnp.shape(v) != (N_JOINTS,):
+        raise ValueError(f"{name} has shape {jnp.shape(v)}; give one value per joint, shape ({N_JOINTS},)")
     return [v[i] for i in range(N_JOINTS)]
 
 
@@ -353,7 +373,7 @@ def _g(params):
 
 
 def _inverse_dynamics(params: ArmParams, q, qd, qdd):
-    return jnp.stack(_newton_euler(_links(params, q), _split(qd), _split(qdd), _g(params)))
+    return jnp.stack(_newton_euler(_links(params, q), _split(qd), _split(qdd, "qdd"), _g(params)))
 
 
 @jax.custom_vjp
@@ -426,6 +446,7 @@ def dynamics_terms(params: ArmParams, q, qd):
 def _forward_dynamics(params: ArmParams, q, qd, tau):
     links = _links(params, q)
     b = _newton_euler(links, _split(qd), None, _g(params))
+    _split(tau, "tau")
     rhs = [tau[i] - b[i] for i in range(N_JOINTS)]
     M = _mass_matrix_entries(links)
     return jnp.stack(_cholesky_solve(M, rhs)), M

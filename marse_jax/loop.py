@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from . import draws, dynamics, plant
-from .controllers import ControlOptions, Controller, Gains, LawContext
+from .controllers import ControlOptions, Controller, Gains, LawContext, validate_gains
 from .params import N_JOINTS, ArmParams
 
 MODES = ("continuous", "sampled")
@@ -264,6 +264,10 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
 
         mjx_model = _build(plant_params, cfg.h / cfg.substeps if cfg.mode == "sampled" else cfg.h, cfg.integrator)
     options = options.validate().resolved(backend)
+    try:  # concrete gains are checked here; traced ones (tuning) by whoever made them
+        validate_gains(gains)
+    except (jax.errors.TracerBoolConversionError, jax.errors.ConcretizationTypeError):
+        pass
     dt = plant_params.mass.dtype
     h = cfg.h
     n = int(round(duration / h))

@@ -503,3 +503,13 @@ def test_smoothed_training_loss_is_smooth_through_the_nominal_friction():
     for eps in (1e-4, 1e-5):
         fd = (float(f(x + eps * d)) - float(f(x - eps * d))) / (2 * eps)
         assert abs(g - fd) <= 1e-4 * abs(fd), f"eps = {eps}: derivative {g}, central difference {fd}"
+
+
+def test_rollout_and_make_gains_refuse_bad_gains():
+    p = mj.ideal(mj.etsmarse_params())
+    with pytest.raises(ValueError, match="unknown gain"):
+        C.make_gains(kp=1.0, ki=1.0, kd=1.0, mu=0.5, alpha=1.0, lam=1.0, ks=1.0, kq=2.0)
+    good = dict(kp=1.0, ki=1.0, kd=1.0, mu=0.5, alpha=1.0, lam=1.0, ks=1.0)
+    for bad, words in ((dict(mu=2.5), "outside"), (dict(kp=-1.0), "negative")):
+        with pytest.raises(ValueError, match=words):
+            R.rollout(p, p, C.NCFPIDSMC, C.make_gains(**{**good, **bad}), RF.sine(), 0.01, cfg=R.LoopConfig(mode="sampled"))

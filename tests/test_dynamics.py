@@ -276,3 +276,23 @@ def test_twist_has_the_exact_zeros_and_nothing_else_moves():
     c, s = twist(jnp.asarray(other))
     np.testing.assert_allclose(np.asarray(c), np.cos(other), rtol=1e-15, atol=0)
     np.testing.assert_allclose(np.asarray(s), np.sin(other), rtol=1e-15, atol=0)
+
+
+def test_public_functions_refuse_wrong_sizes_naming_the_argument():
+    """A 6-vector or a 6-joint ArmParams would be indexed silently (JAX clamps indices); batched q
+    would be read as one state. Each is refused at trace time, naming what is wrong."""
+    import marse_jax as mj
+
+    p = mj.etsmarse_params()
+    z7, z6 = jnp.zeros(7), jnp.zeros(6)
+    six = p._replace(**{f: getattr(p, f)[:6] for f in ("mass", "com", "inertia", "alpha", "a", "d", "theta_offset")})
+    cases = [
+        (lambda: mj.forward_dynamics(p, z7, z6, z7), "qd"), (lambda: mj.forward_dynamics(p, z7, z7, z6), "tau"),
+        (lambda: mj.bias_forces(p, z7, z6), "qd"), (lambda: mj.mass_matrix(p, jnp.zeros((2, 7))), "q has shape"),
+        (lambda: mj.mass_matrix(six, z7), "params.mass"), (lambda: mj.gravity_torques(six, z7), "params.mass"),
+        (lambda: mj.forward_kinematics(six, z7), "params.mass"), (lambda: mj.inverse_dynamics(p, z7, z7, z6), "qdd"),
+        (lambda: jax.jit(mj.forward_dynamics)(p, z7, z6, z7), "qd"),
+    ]
+    for f, words in cases:
+        with pytest.raises(ValueError, match=words):
+            f()

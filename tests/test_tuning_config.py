@@ -28,6 +28,8 @@ GOOD_GAINS = 'controller = "NCFPIDSMC"\n[gains]\nkp = 1.0\nki = 1.0\nkd = 1.0\nm
         (GOOD_GAINS.replace("kd = 1.0", "kd = [1.0, 2.0]"), "gains.kd"),
         (GOOD_GAINS.replace("ks = 1.0\n", ""), "gains.ks"),
         (GOOD_GAINS + "kx = 3.0\n", "gains.kx"),
+        (GOOD_GAINS.replace("mu = 0.5", "mu = 0.02"), "train.init"),  # valid for a rollout, not for the tuner
+        (GOOD_GAINS.replace("mu = 0.5", "mu = 1.99"), "train.init"),
     ],
 )
 def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_text, key):

@@ -13,11 +13,9 @@ import tomllib
 
 import numpy as np
 
-from marse_jax.controllers import CONTROLLERS, GAIN_FIELDS
+from marse_jax.controllers import CONTROLLERS, GAIN_FIELDS, GAIN_KEYS, MU_RANGE  # noqa: F401
 from marse_jax.outputs import write_file as atomic_write  # noqa: F401  (one file, renamed into place)
 
-GAIN_KEYS = tuple(k for k in GAIN_FIELDS if k != "mu_s")
-MU_RANGE = (0.0, 2.0)  # open interval; D^{mu+1} then has an order in (1, 3)
 
 
 class ConfigError(ValueError):

@@ -21,10 +21,10 @@ import numpy as np
 
 import marse_jax as mj
 from marse_jax import references as RF
-from marse_jax.controllers import GAIN_FIELDS, ControlOptions, Gains
+from marse_jax.controllers import GAIN_FIELDS, MU_TUNE_RANGE, ControlOptions, Gains
 
 DIVERGED_COST = 1e3
-MU_LO, MU_HI = 0.05, 1.95
+MU_LO, MU_HI = MU_TUNE_RANGE
 
 
 class Scenario(NamedTuple):

@@ -74,6 +74,14 @@ def load_config(args):
         alt = os.path.join(os.path.dirname(os.path.abspath(args.config)), os.path.basename(init))
         init = alt if os.path.exists(alt) else init
     name, table = load_gain_file(init)
+    import numpy as np
+
+    from marse_jax.controllers import MU_TUNE_RANGE
+
+    lo, hi = MU_TUNE_RANGE
+    if "mu" in cfg["train"]["tune"] and any(not lo < float(x) < hi for x in np.ravel(table["mu"])):
+        raise ConfigError(f"config key 'train.init': {init} has gains.mu = {table['mu']}, outside ({lo:g}, {hi:g}), the "
+                          f"range the tuner can represent; start from {lo:g} < mu < {hi:g}, or leave mu out of train.tune")
     if name != cfg["scenario"]["controller"]:
         raise ConfigError(f"config key 'train.init': {init} holds gains of {name}, the scenario tunes "
                           f"{cfg['scenario']['controller']}; give a gain file of that controller")
