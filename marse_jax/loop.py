@@ -25,8 +25,11 @@ error):
   (the encoder behind the backlash play operator) at ``control_rate``, its torque is saturated and
   held, and the plant is integrated with RK4 at ``control_rate * substeps``.
 
-A step whose state is not finite, or whose |q| or |qd| exceeds the divergence bounds, marks the
-rollout as diverged (time and joint recorded); the plant state is then frozen, so outputs stay finite.
+A step whose state is not finite, or that leaves physical motion -- a tracking error beyond
+``LoopConfig.e_bound`` (pi rad: the arm is on the wrong side of the reference), a joint speed beyond
+``qd_bound`` (50 rad/s, about 3000 deg/s: ten times a fast human arm motion) or an angle beyond
+``q_bound`` (100 rad) -- marks the rollout as diverged (time and joint recorded); the plant state is
+then frozen, so outputs stay finite. Every statistic, report and plot counts such a run as diverged.
 """
 from __future__ import annotations
 
@@ -68,7 +71,8 @@ class LoopConfig(NamedTuple):
     disturbance_sigma: float = 0.0  # E(t) = sigma * randn (eq 38 has 0.5)
     disturbance_shared: bool = True  # eq 38's randn(1,1): one draw for all joints (False: per joint)
     q_bound: float = 100.0  # divergence: |q| beyond this (rad) ...
-    qd_bound: float = 1e4  # ... or |qd| beyond this (rad/s)
+    qd_bound: float = 50.0  # ... or |qd| beyond this (rad/s) ...
+    e_bound: float = 3.141592653589793  # ... or a tracking error |theta_d - theta| beyond this (rad)
     friction_smooth: float = 0.0  # > 0: tanh(qd/width) for the plant's Coulomb sign
     checkpoint_every: int = 0  # > 0: rematerialise blocks of this many steps in reverse mode
     integrator: str = "rk4"  # sampled mode's plant integrator: "rk4" or "euler" (semi-implicit)
@@ -87,6 +91,9 @@ class LoopConfig(NamedTuple):
             raise ValueError(f"substeps = {self.substeps}; need >= 1")
         if int(self.unroll) < 1:
             raise ValueError(f"unroll = {self.unroll}; need >= 1 (steps per loop iteration)")
+        for name in ("q_bound", "qd_bound", "e_bound"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} = {getattr(self, name)}; the divergence bounds must be > 0")
         if self.disturbance_sigma < 0:
             raise ValueError(f"disturbance_sigma = {self.disturbance_sigma}; must be >= 0")
         if int(self.grad_window) < 0:
@@ -133,9 +140,11 @@ def _disturbance(noise, k, cfg: LoopConfig, dtype, scale=1.0):
     return jnp.broadcast_to(cfg.disturbance_sigma * scale * noise[k], (N_JOINTS,)).astype(dtype)
 
 
-def _bad(q, qd, cfg: LoopConfig):
-    """(bad?, joint): non-finite or out-of-bounds state."""
-    badness = jnp.where(jnp.isfinite(q) & jnp.isfinite(qd), jnp.maximum(jnp.abs(q) / cfg.q_bound, jnp.abs(qd) / cfg.qd_bound), jnp.inf)
+def _bad(q, qd, e, cfg: LoopConfig):
+    """(bad?, joint): a non-finite state, or one outside physical motion (the bounds of LoopConfig)."""
+    ok = jnp.isfinite(q) & jnp.isfinite(qd) & jnp.isfinite(e)
+    badness = jnp.maximum(jnp.maximum(jnp.abs(q) / cfg.q_bound, jnp.abs(qd) / cfg.qd_bound), jnp.abs(e) / cfg.e_bound)
+    badness = jnp.where(ok, badness, jnp.inf)
     return jnp.any(badness > 1.0), jnp.argmax(badness)
 
 
@@ -328,7 +337,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
             st = merge(dyn, blockvals, consts)
             (q1, v1, y1, s1, st1), out = step(plant_params, nominal, controller, gains, reference, noise, cfg, opts, k, q, v, y, s, st,
                                               mjx_model, disturbance_scale, backend)
-            bad, joint = _bad(q1, v1, cfg)
+            bad, joint = _bad(q1, v1, out[4], cfg)
             new_div = bad & ~div
             t_now = out[0]
             t_div = jnp.where(new_div, t_now, t_div)

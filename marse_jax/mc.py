@@ -45,14 +45,17 @@ class Draws(NamedTuple):
 
 
 def sample_draws(seed: int, index, ranges: dict, dtype):
-    """Draws for the integer indices ``index`` (each from fold_in(PRNGKey(seed), i))."""
+    """Draws for the integer indices ``index`` (each from fold_in(PRNGKey(seed), i)); the same
+    numbers, to rounding, whatever ``dtype``."""
     import jax
     import jax.numpy as jnp
 
     def one(i):
         k = jax.random.fold_in(jax.random.PRNGKey(seed), i)
         kb, kf, ks, km, kn = jax.random.split(k, 5)
-        u = lambda kk, lo_hi: jax.random.uniform(kk, (), dtype, lo_hi[0], lo_hi[1])
+        # drawn in the widest float enabled and rounded: float32 and float64 runs get the same draws
+        wide = jax.dtypes.canonicalize_dtype(jnp.float64)
+        u = lambda kk, lo_hi: jax.random.uniform(kk, (), wide, lo_hi[0], lo_hi[1]).astype(dtype)
         me = ranges["model_error"]
         return Draws(u(kb, ranges["body_mass"]), u(kf, ranges["friction_scale"]), u(ks, ranges["sigma"]),
                      u(km, (-me, me)), kn)

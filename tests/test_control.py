@@ -513,3 +513,19 @@ def test_rollout_and_make_gains_refuse_bad_gains():
     for bad, words in ((dict(mu=2.5), "outside"), (dict(kp=-1.0), "negative")):
         with pytest.raises(ValueError, match=words):
             R.rollout(p, p, C.NCFPIDSMC, C.make_gains(**{**good, **bad}), RF.sine(), 0.01, cfg=R.LoopConfig(mode="sampled"))
+
+
+def test_a_run_far_from_the_reference_counts_as_diverged():
+    """Divergence means leaving physical motion, not only |q| > 100 rad: a loop whose tracking error
+    passes pi rad (here: no control, the reference 3.5 rad away and moving) is diverged, with its
+    time and joint, and every statistic that reads the flag treats it so."""
+    p = mj.ideal(mj.etsmarse_params())
+    zero = C.make_gains(kp=0.0, ki=0.0, kd=0.0, mu=1.0, alpha=0.0, lam=0.0, ks=0.0)
+    ref = RF.sine(amplitude=jnp.array([0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0]), omega=3.0, offset=jnp.array([0, 0, 0, 3.0, 0, 0, 0.0]))
+    tr = R.rollout(p, p, C.PID, zero, ref, 1.0, cfg=R.LoopConfig(mode="sampled"))
+    e = np.asarray(tr.e)
+    first = np.argmax(np.abs(e[:, 3]) > np.pi)
+    assert np.abs(e).max() < 100 and bool(tr.diverged) and int(tr.diverged_joint) == 3
+    assert abs(float(tr.diverged_time) - float(tr.t[first])) <= 1e-3 + 1e-12
+    with pytest.raises(ValueError, match="e_bound"):
+        R.LoopConfig(e_bound=0.0).validate()

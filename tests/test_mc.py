@@ -91,3 +91,26 @@ def test_an_existing_output_folder_is_kept_unless_forced(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--out" in err[0] and "--force" in err[0]
     assert os.listdir(out) == ["summary.json"] and (out / "summary.json").read_text() == "my summary"
+
+
+def test_float32_and_float64_runs_draw_the_same_plants():
+    """The same seed gives the same draws in either precision (to float32 rounding), so the two can
+    be compared draw for draw; the tuner's draws likewise (tuning.loss.draw)."""
+    import jax.numpy as jnp
+
+    from marse_jax import mc
+    from tuning import config as TC
+    from tuning import loss as L
+
+    ranges = {"body_mass": (50.0, 110.0), "friction_scale": (0.5, 1.5), "sigma": (0.0, 2.0), "model_error": 0.2}
+    a = mc.sample_draws(3, np.arange(16), ranges, jnp.float32)
+    b = mc.sample_draws(3, np.arange(16), ranges, jnp.float64)
+    for k in ("body_mass", "friction_scale", "sigma", "model_error"):
+        np.testing.assert_allclose(np.asarray(getattr(a, k), np.float64), np.asarray(getattr(b, k)), rtol=1e-6, err_msg=k)
+    cfg = TC.validate_tuning({})
+    import jax
+
+    d32 = L.draw(jax.random.PRNGKey(5), 8, L.make_scenario(cfg, dtype="float32"))[2]
+    d64 = L.draw(jax.random.PRNGKey(5), 8, L.make_scenario(cfg, dtype="float64"))[2]
+    for k in d64:
+        np.testing.assert_allclose(np.asarray(d32[k], np.float64), np.asarray(d64[k]), rtol=1e-6, err_msg=k)
