@@ -181,7 +181,7 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
         T.load_checkpoint(ck, second, "other")
 
 
-def test_cli_interrupted_and_resumed_writes_the_uninterrupted_gains(tmp_path, monkeypatch):
+def test_cli_interrupted_and_resumed_writes_the_uninterrupted_gains(tmp_path, monkeypatch, capsys):
     """marse-tune itself: killed after step 2 of 4, then --resume, gives the same gain file as a
     run that was never interrupted (PID on 20 ms rollouts, to keep the compile short)."""
     init = tmp_path / "init.toml"
@@ -200,12 +200,31 @@ def test_cli_interrupted_and_resumed_writes_the_uninterrupted_gains(tmp_path, mo
         return real_step(self, state)
 
     monkeypatch.setattr(T.Tuner, "step", dying_step)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(SystemExit) as exc:  # Ctrl-C: where the checkpoint is and how to resume, no traceback
         T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline"])
+    assert exc.value.code == 130
+    err = capsys.readouterr().err
+    ck = str(b) + ".ckpt.npz"
+    assert ck in err and f"--out {b} --no-report --no-baseline --resume" in err
     assert not b.exists()  # only the checkpoint, no half-written gain file
     monkeypatch.setattr(T.Tuner, "step", real_step)
+    # an edited initial gain file does not resume from the old run's checkpoint
+    init.write_text(init.read_text().replace("kp = 20.0", "kp = 21.0"))
+    with pytest.raises(SystemExit) as exc:
+        T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline", "--resume"])
+    assert exc.value.code == 2 and "initial gains" in capsys.readouterr().err
+    init.write_text(init.read_text().replace("kp = 21.0", "kp = 20.0"))
+    # a truncated checkpoint is reported as such
+    good = open(ck, "rb").read()
+    open(ck, "wb").write(good[: len(good) // 2])
+    with pytest.raises(SystemExit) as exc:
+        T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline", "--resume"])
+    assert exc.value.code == 2 and "corrupt or truncated" in capsys.readouterr().err
+    open(ck, "wb").write(good)
     T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline", "--resume"])
     assert a.read_text() == b.read_text()
+    assert not os.path.exists(ck)  # removed after the successful run
+    assert sorted(os.listdir(b.parent)) == ["g.loss.png", "g.report.json", "g.report.md", "g.toml"]  # no temporaries left
 
 
 _SHARDED_SCRIPT = r"""

@@ -206,13 +206,17 @@ def load_checkpoint(path, tuner, fingerprint):
 
     if not os.path.exists(path):
         raise ConfigError(f"--resume: no checkpoint {path!r}; run without --resume first")
-    z = np.load(path, allow_pickle=False)
-    meta = json.loads(str(z["meta"]))
-    if meta["fingerprint"] != fingerprint:
-        raise ConfigError(f"--resume: {path} was written for another config; remove it or run without --resume")
     template = tuner.init_state()
     treedef = jax.tree.structure((template["theta"], template["opt"]))
-    leaves = [jnp.asarray(z[f"arr_{i}"]) for i in range(treedef.num_leaves)]
+    try:
+        z = np.load(path, allow_pickle=False)
+        meta = json.loads(str(z["meta"]))
+        leaves = [jnp.asarray(z[f"arr_{i}"]) for i in range(treedef.num_leaves)]
+    except Exception as exc:  # a truncated or corrupt file: zip, EOF, key or JSON errors
+        raise ConfigError(f"--resume: the checkpoint {path} is corrupt or truncated ({type(exc).__name__}); "
+                          "remove it and run without --resume") from None
+    if meta.get("fingerprint") != fingerprint:
+        raise ConfigError(f"--resume: {path} was written for another config or other initial gains; remove it or run without --resume")
     theta, opt = jax.tree.unflatten(treedef, leaves)
     return {"theta": theta, "opt": opt, "step": meta["step"], "lr_scale": meta["lr_scale"], "history": meta["history"]}
 
@@ -416,7 +420,9 @@ def main(argv=None):
     import marse_jax as mj
     from tuning.config import load_gain_file
 
-    fingerprint = json.dumps(cfg, sort_keys=True, default=str)
+    # a checkpoint belongs to this config and these initial gains (their content, not their file name)
+    fingerprint = json.dumps({"config": cfg, "init": {k: np.asarray(v).tolist() for k, v in init_table.items()}},
+                             sort_keys=True, default=str)
     ckpt = args.out + ".ckpt.npz"
     t_start = time.perf_counter()
     tuner = Tuner(cfg, init_table)
@@ -443,9 +449,17 @@ def main(argv=None):
             if state["step"] == tuner.steps or time.perf_counter() - saved_at >= CHECKPOINT_S:
                 save_checkpoint(ckpt, tuner, state, fingerprint)
                 saved_at = time.perf_counter()
-    except BaseException:
+    except BaseException as exc:
         if state["step"] > done_at_start:
             save_checkpoint(ckpt, tuner, state, fingerprint)  # the steps done so far, for --resume
+        if isinstance(exc, KeyboardInterrupt):
+            import shlex
+
+            again = " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv) if a != "--resume")
+            saved = (f"the {state['step']} steps done are in {ckpt}; continue with:\n  marse-tune {again} --resume"
+                     if os.path.exists(ckpt) else "no step had finished: nothing to resume")
+            print(f"\nmarse-tune: interrupted at step {state['step']} of {tuner.steps}; {saved}", file=sys.stderr)
+            raise SystemExit(130) from None
         raise
     gains = tuner.gains(state)
     final_table = {k: np.asarray(getattr(gains, k)) for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}
