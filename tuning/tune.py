@@ -418,7 +418,6 @@ def main(argv=None):
     import numpy as np
 
     import marse_jax as mj
-    from tuning.config import load_gain_file
 
     # a checkpoint belongs to this config and these initial gains (their content, not their file name)
     fingerprint = json.dumps({"config": cfg, "init": {k: np.asarray(v).tolist() for k, v in init_table.items()}},
@@ -480,8 +479,7 @@ def main(argv=None):
                     "gains": {k: np.asarray(getattr(g_cma, k)).tolist() for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}}
     if not args.no_report:
         n_eval = cfg["train"]["eval_seeds"]
-        _, paper = load_gain_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs", "paper.toml"))
-        cands = {"tuned": gains, "initial": tuner.base, "paper": mj.make_gains(**paper)}
+        cands = {"tuned": gains, "initial": tuner.base, "paper": mj.paper_gains()}  # configs/paper.toml's values, from the package
         if baseline is not None:
             cands["cma-es"] = g_cma
         evaluators = {mode: make_evaluator(cfg, n_eval, mode) for mode in ("sampled", "continuous")}
