@@ -344,9 +344,9 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
             j_div = jnp.where(new_div, joint, j_div)
             div = div | bad
             keep = lambda new, old: jax.tree.map(lambda x, x_old: jnp.where(div, x_old, x), new, old)
-            # Only the plant state is frozen. The controller state is not: it stays finite (it is
-            # updated from the last finite state), and a select over it would touch every leaf every
-            # step and, under vmap, give the batch axis to whatever it selects.
+            # Only the plant state is frozen, not the controller's: a select over it would touch every
+            # leaf every step and, under vmap, give the batch axis to whatever it selects. Its history
+            # may take in the diverging step's error; nothing read after the divergence depends on it.
             q1, v1, y1, s1 = keep((q1, v1, y1, s1), (q, v, y, s))
             # Once diverged, report the frozen last finite state (no torque, no surface).
             r = out[3]
@@ -395,6 +395,8 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         inner, o = jax.lax.scan(lambda c_, k: body(c_, k, blockvals), inner, jnp.arange(head))
         parts.append(o)
         carry = flush(inner, blockvals) if head == b - 1 else (inner, blockvals)
+    elif b == 1 and cfg.mode == "continuous":  # e_0, pushed before the loop, fills a block of one sample
+        carry = flush(*carry)
 
     if W and cfg.parallel_windows:
         # The windows side by side (cfg.parallel_windows): a forward pass over the whole horizon

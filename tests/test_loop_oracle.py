@@ -119,6 +119,7 @@ def oracle(name, mode, fractional, t, q, qd, e, p, L):
 
 CASES = [(name, mode, block, frac) for name in ("FPID", "NFSMC", "NCFPIDSMC") for mode in ("sampled", "continuous")
          for block, frac in ((0, "gl"), (8, "gl"), (0, "caputo"))]
+CASES += [("NCFPIDSMC", mode, 1, "gl") for mode in ("sampled", "continuous")]  # blocks of one sample: a flush every step
 
 
 @pytest.mark.parametrize("name,mode,block,fractional", CASES)
@@ -126,7 +127,10 @@ def test_logged_surface_and_torque_equal_their_definitions(name, mode, block, fr
     # friction (the model's F term), no saturation or backlash: u is the law's value, the encoder reads q
     p = mj.etsmarse_params(torque_limit=np.full(7, np.inf), backlash=np.zeros(7))
     opts = C.ControlOptions(memory_s=MEMORY_S, gl_block=block, fractional=fractional, share_mu=False)
-    cfg = R.LoopConfig(mode=mode, h=H, substeps=2, disturbance_sigma=0.5)
+    # from e(0) != 0 the GL impulse (D^{mu_s+1} of a zero history) swings the joints past the default bounds
+    # of physical motion (50 rad/s, pi rad of error) in the first samples: raised here, the definitions are
+    # what is tested
+    cfg = R.LoopConfig(mode=mode, h=H, substeps=2, disturbance_sigma=0.5, qd_bound=1e3, e_bound=20.0)
     gains = C.make_gains(**GAINS)
     ref = RF.sine(AMP, OMEGA, OFFSET)
     run = jax.jit(lambda pl, g, key: R.rollout(pl, pl, C.get_controller(name), g, ref, DURATION, key, cfg=cfg, options=opts,
