@@ -27,7 +27,7 @@ error):
 
 A step whose state is not finite, or that leaves physical motion -- a tracking error beyond
 ``LoopConfig.e_bound`` (pi rad: the arm is on the wrong side of the reference), a joint speed beyond
-``qd_bound`` (50 rad/s, about 3000 deg/s: ten times a fast human arm motion) or an angle beyond
+``qd_bound`` (100 rad/s, about 5700 deg/s: far beyond any arm motion) or an angle beyond
 ``q_bound`` (100 rad) -- marks the rollout as diverged (time and joint recorded); the plant state is
 then frozen, so outputs stay finite. Every statistic, report and plot counts such a run as diverged.
 """
@@ -71,7 +71,7 @@ class LoopConfig(NamedTuple):
     disturbance_sigma: float = 0.0  # E(t) = sigma * randn (eq 38 has 0.5)
     disturbance_shared: bool = True  # eq 38's randn(1,1): one draw for all joints (False: per joint)
     q_bound: float = 100.0  # divergence: |q| beyond this (rad) ...
-    qd_bound: float = 50.0  # ... or |qd| beyond this (rad/s) ...
+    qd_bound: float = 100.0  # ... or |qd| beyond this (rad/s) ...
     e_bound: float = 3.141592653589793  # ... or a tracking error |theta_d - theta| beyond this (rad)
     friction_smooth: float = 0.0  # > 0: tanh(qd/width) for the plant's Coulomb sign
     checkpoint_every: int = 0  # > 0: rematerialise blocks of this many steps in reverse mode

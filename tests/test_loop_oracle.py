@@ -128,7 +128,7 @@ def test_logged_surface_and_torque_equal_their_definitions(name, mode, block, fr
     p = mj.etsmarse_params(torque_limit=np.full(7, np.inf), backlash=np.zeros(7))
     opts = C.ControlOptions(memory_s=MEMORY_S, gl_block=block, fractional=fractional, share_mu=False)
     # from e(0) != 0 the GL impulse (D^{mu_s+1} of a zero history) swings the joints past the default bounds
-    # of physical motion (50 rad/s, pi rad of error) in the first samples: raised here, the definitions are
+    # of physical motion (100 rad/s, pi rad of error) in the first samples: raised here, the definitions are
     # what is tested
     cfg = R.LoopConfig(mode=mode, h=H, substeps=2, disturbance_sigma=0.5, qd_bound=1e3, e_bound=20.0)
     gains = C.make_gains(**GAINS)
