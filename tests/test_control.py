@@ -370,8 +370,10 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
     nominal = mj.add_human_arm(p, 75.0)
     ref = RF.hand_to_mouth()
     opts = C.ControlOptions(sign="tanh", phi=0.2, memory_s=0.05, gl_block=16)
+    # (divergence by the state's magnitude only, |q| > 100 rad: so that the diverging case below leaves
+    # the bounds in the second window, not at the first fast swing)
     cfg = lambda par: R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
-                                   checkpoint_every=32, grad_window=64, parallel_windows=par)
+                                   checkpoint_every=32, grad_window=64, parallel_windows=par, qd_bound=1e4, e_bound=1e3)
     g0 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05))
     run = lambda g, par, T=0.2: R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, T, jax.random.PRNGKey(3), cfg=cfg(par),
                                           options=opts, q0=ref(0.0)[0], backend="ffi")
