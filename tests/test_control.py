@@ -496,7 +496,9 @@ def test_smoothed_training_loss_is_smooth_through_the_nominal_friction():
     ref = RF.sine(0.3, 2.0, 0.2)
 
     def loss(qd0):
-        tr = R.rollout(p, nominal, C.NCFPIDSMC, gains, ref, 0.05, cfg=cfg, options=opts, q0=jnp.full(7, 0.2), qd0=qd0)
+        # (the compiled plant: XLA:CPU compiles the native loop's gradient for a minute)
+        tr = R.rollout(p, nominal, C.NCFPIDSMC, gains, ref, 0.05, cfg=cfg, options=opts, q0=jnp.full(7, 0.2), qd0=qd0,
+                       backend="ffi")
         return jnp.sum(tr.e**2) + 1e-6 * jnp.sum(tr.u**2)
 
     x, d = jnp.zeros(7), jnp.linspace(1.0, 2.0, 7)
