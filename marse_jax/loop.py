@@ -34,6 +34,7 @@ then frozen, so outputs stay finite. Every statistic, report and plot counts suc
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -72,7 +73,7 @@ class LoopConfig(NamedTuple):
     disturbance_shared: bool = True  # eq 38's randn(1,1): one draw for all joints (False: per joint)
     q_bound: float = 100.0  # divergence: |q| beyond this (rad) ...
     qd_bound: float = 100.0  # ... or |qd| beyond this (rad/s) ...
-    e_bound: float = 3.141592653589793  # ... or a tracking error |theta_d - theta| beyond this (rad)
+    e_bound: float = math.pi  # ... or a tracking error |theta_d - theta| beyond this (rad)
     friction_smooth: float = 0.0  # > 0: tanh(qd/width) for the plant's Coulomb sign
     checkpoint_every: int = 0  # > 0: rematerialise blocks of this many steps in reverse mode
     integrator: str = "rk4"  # sampled mode's plant integrator: "rk4" or "euler" (semi-implicit)
@@ -285,14 +286,14 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     q = jnp.zeros(N_JOINTS, dt) if q0 is None else jnp.asarray(q0, dt)
     v = jnp.zeros(N_JOINTS, dt) if qd0 is None else jnp.asarray(qd0, dt)
     reference = _in_dtype(reference, dt)
-    r0, rd0, _ = reference(jnp.asarray(0.0, dt))
+    r0, rd0, rdd0 = reference(jnp.asarray(0.0, dt))
     e0, ed0 = r0 - q, rd0 - v
     st = controller.init(nominal, gains, h, options, e0, ed0)
     s0 = jnp.zeros(N_JOINTS, dt)
     if cfg.mode == "continuous":
         _check_continuous_plant(plant_params)
         # s(t_0) from the empty history, then e_0 enters the history
-        s0 = controller.law(st, gains, _context(nominal, q, v, r0, rd0, reference(jnp.asarray(0.0, dt))[2], cfg.friction_smooth),
+        s0 = controller.law(st, gains, _context(nominal, q, v, r0, rd0, rdd0, cfg.friction_smooth),
                             options, h)[1].at(e0, ed0)
         st = controller.update(st, gains, e0, h, options)
         step = _continuous_step
