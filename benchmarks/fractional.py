@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from marse_jax import fractional as fr
-from tuning.config import atomic_write
+from marse_jax.config import atomic_write
 
 MUS = (1.5, -1.5, 2.5)
 

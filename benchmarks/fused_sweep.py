@@ -16,7 +16,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks.suite import ours  # noqa: E402
-from tuning.config import atomic_write  # noqa: E402
+from marse_jax.config import atomic_write  # noqa: E402
 
 
 def main(argv=None):

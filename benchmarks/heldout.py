@@ -27,7 +27,7 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     import marse_jax as mj
-    from tuning.config import load_gain_file
+    from marse_jax.config import load_gain_file
     from tuning.tune import _parse, load_config, make_evaluator
 
     ns = _parse(["--config", args.config])  # marse-tune's own defaults for everything else

@@ -17,7 +17,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from tuning.config import atomic_write  # noqa: E402
+from marse_jax.config import atomic_write  # noqa: E402
 
 FORMS = (("rk4", 2, 0), ("euler", 1, 64), ("euler", 1, 0), ("euler", 2, 64))  # (integrator, substeps, gl_block)
 
@@ -37,7 +37,7 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     import marse_jax as mj
-    from tuning import config as C
+    from marse_jax import config as C
     from tuning import loss as L
 
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")

@@ -25,7 +25,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks.suite import ours_fn  # noqa: E402
-from tuning.config import atomic_write  # noqa: E402
+from marse_jax.config import atomic_write  # noqa: E402
 
 FREE = {"parameter", "tuple", "get-tuple-element", "constant", "bitcast"}
 _HEAD = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")

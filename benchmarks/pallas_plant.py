@@ -41,7 +41,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)  # for the float64 reference; the timed forms are float32
     import marse_jax as mj
     from marse_jax import pallas_plant, plant
-    from tuning.config import atomic_write
+    from marse_jax.config import atomic_write
 
     p64 = mj.add_human_arm(mj.etsmarse_params(), 75.0)
     p32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), p64)

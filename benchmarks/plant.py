@@ -25,7 +25,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import marse_jax as mj  # noqa: E402
-from tuning.config import atomic_write  # noqa: E402
+from marse_jax.config import atomic_write  # noqa: E402
 
 
 def bench_ours(params, batch, n_steps, method, dtype, repeats=3, impl="xla"):

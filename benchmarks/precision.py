@@ -21,7 +21,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from tuning.config import atomic_write  # noqa: E402
+from marse_jax.config import atomic_write  # noqa: E402
 
 
 def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0, per_draw=False, grad_window=0.0,
@@ -38,7 +38,7 @@ def compare(horizon, seeds, scen, key=0, phi=0.1, perturb=0.0, smooth_plant=0.0,
     import numpy as np
 
     import marse_jax as mj
-    from tuning import config as C
+    from marse_jax import config as C
     from tuning import loss as L
 
     _, table = C.load_gain_file(os.path.join(os.path.dirname(__file__), "..", "configs", "tune_init.toml"))

@@ -92,7 +92,7 @@ def main(argv=None):
     ap.add_argument("--json")
     args = ap.parse_args(argv)
 
-    from tuning.config import atomic_write
+    from marse_jax.config import atomic_write
     from tuning.tune import _parse, load_config
 
     # marse-tune's own argument parsing and overrides, with this script's overrides

@@ -19,7 +19,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from tuning.config import atomic_write  # noqa: E402
+from marse_jax.config import atomic_write  # noqa: E402
 
 
 def main(argv=None):
@@ -35,7 +35,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import marse_jax as mj
     from marse_jax import pallas_plant
-    from tuning import config as C
+    from marse_jax import config as C
     from tuning import loss as L
 
     pallas_plant._interpret = lambda interpret: False  # the Triton kernels, as on a GPU

@@ -21,7 +21,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from tuning.config import atomic_write  # noqa: E402
+from marse_jax.config import atomic_write  # noqa: E402
 
 
 def main(argv=None):
@@ -40,7 +40,7 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     import marse_jax as mj
-    from tuning import config as C
+    from marse_jax import config as C
     from tuning import loss as L
 
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")

@@ -322,7 +322,7 @@ def _parse(argv):
 
 
 def _check(args):
-    from tuning.config import ConfigError
+    from .config import ConfigError
 
     def bad(key, msg, fix):
         raise ConfigError(f"--{key}: {msg}; {fix}")
@@ -375,10 +375,13 @@ def _check(args):
 
 def main(argv=None):
     args = _parse(argv)
-    from tuning.config import ConfigError, load_gain_file
+    from .config import ConfigError, find_config, load_gain_file
 
     try:
         _check(args)
+        if not os.path.exists(find_config(args.gains)):
+            raise ConfigError(f"--gains {args.gains!r} does not exist; run marse-tune first (it writes "
+                              "results/tuned/default.toml), or give --gains FILE (configs/paper.toml: the paper's gains)")
         name, table = load_gain_file(args.gains)
     except ConfigError as exc:
         print(f"marse-mc: {exc}", file=sys.stderr)

@@ -99,7 +99,7 @@ def _family_form(monkeypatch, grad):
 
 
 def test_rollout_cost_refuses_a_family_of_other_kinematics():
-    from tuning import config as C
+    from marse_jax import config as C
     from tuning import loss as L
 
     sc = L.make_scenario(C.validate_tuning({"scenario": {"duration": 0.01}}))

@@ -99,7 +99,7 @@ def test_float32_and_float64_runs_draw_the_same_plants():
     import jax.numpy as jnp
 
     from marse_jax import mc
-    from tuning import config as TC
+    from marse_jax import config as TC
     from tuning import loss as L
 
     ranges = {"body_mass": (50.0, 110.0), "friction_scale": (0.5, 1.5), "sigma": (0.0, 2.0), "model_error": 0.2}

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import marse_jax as mj
-from tuning import config as C
+from marse_jax import config as C
 from tuning import loss as L
 from tuning import tune as T
 
@@ -233,7 +233,7 @@ from jax.flatten_util import ravel_pytree
 jax.config.update("jax_enable_x64", True)
 import marse_jax as mj
 from marse_jax import sharding
-from tuning import config as C, loss as L
+from marse_jax import config as C, loss as L
 _, table = C.load_gain_file("configs/tune_init.toml")
 base = mj.make_gains(**table)
 cfg = C.validate_tuning({"scenario": {"duration": 0.1}, "train": {"seeds": 4}})

@@ -4,7 +4,7 @@ import os
 import jax
 import pytest
 
-from tuning import config as C
+from marse_jax import config as C
 from tuning import tune
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -192,3 +192,37 @@ def test_output_paths_are_checked_before_the_work_and_nothing_is_replaced_unless
     # the default output is named after the config, under results/tuned/ of the working folder: never configs/
     monkeypatch.chdir(tmp_path)
     assert tune._parse(["--config", cfg]).out == os.path.join("results", "tuned", "my_scenario.toml")
+
+
+def test_configs_are_found_from_any_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no configs/ here: the shipped copies are read
+    assert C.find_config("configs/default.toml") == C.shipped_config("default.toml")
+    assert C.load_toml("configs/default.toml")["scenario"]["controller"] == "NCFPIDSMC"
+    assert C.load_gain_file("paper.toml")[0] == "NCFPIDSMC"
+    (tmp_path / "configs").mkdir()  # a user's own file of the same name wins
+    (tmp_path / "configs" / "paper.toml").write_text('controller = "FPID"\n[gains]\nkp = 1\nki = 0\nkd = 1\nmu = 0.5\nalpha = 0\nlam = 0\nks = 0\n')
+    assert C.load_gain_file("configs/paper.toml")[0] == "FPID"
+    beside = tmp_path / "mine" / "scenario.toml"  # train.init relative to its config's folder
+    beside.parent.mkdir()
+    beside.write_text("")
+    (beside.parent / "init.toml").write_text("")
+    assert C.find_config("init.toml", beside=str(beside)) == str(beside.parent / "init.toml")
+    assert C.find_config("elsewhere/none.toml") == "elsewhere/none.toml"  # missing and not a config name: reported by the reader
+    with pytest.raises(C.ConfigError, match="does not exist"):
+        C.load_toml("elsewhere/none.toml")
+
+
+def test_a_missing_compiler_is_one_line_of_warning(tmp_path):
+    import subprocess
+    import sys
+
+    code = "from tuning.loss import resolve_backend as r; print(r('auto', 'sampled'), r('auto', 'sampled'))"
+    env = {**os.environ, "CXX": "no-such-compiler", "MARSE_JAX_CACHE": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["native", "native"]
+    lines = [x for x in out.stderr.splitlines() if "marse" in x]
+    assert len(lines) == 1 and "slower" in lines[0] and "CXX" in lines[0] and 'backend = "native"' in lines[0], out.stderr
+    env.pop("CXX")  # with the compiler: no word
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["ffi", "ffi"] and "marse" not in out.stderr, out.stderr

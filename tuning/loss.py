@@ -12,7 +12,9 @@ map onto (MU_LO, MU_HI) inside (0, 2).
 """
 from __future__ import annotations
 
+import functools
 import math
+import sys
 from typing import NamedTuple
 
 import jax
@@ -81,7 +83,16 @@ def resolve_backend(backend: str, mode: str) -> str:
         return backend
     from marse_jax.ffi_plant import available
 
-    return "ffi" if available()[0] else "native"
+    ok, why = available()
+    if not ok and jax.default_backend() == "cpu":
+        _warn_once(f"marse: warning: backend 'auto' uses the XLA model, several times slower per tuning step than the compiled "
+                   f"one: {why}. Set CXX to a C++ compiler, or backend = \"native\" to silence this.")
+    return "ffi" if ok else "native"
+
+
+@functools.cache
+def _warn_once(message: str) -> None:
+    print(message, file=sys.stderr)
 
 
 # ---- parametrisation ------------------------------------------------------------------------------

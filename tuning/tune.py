@@ -59,7 +59,7 @@ def output_paths(out: str) -> list:
 
 
 def load_config(args):
-    from tuning.config import ConfigError, load_gain_file, load_toml, validate_tuning
+    from marse_jax.config import ConfigError, find_config, load_gain_file, load_toml, validate_tuning
 
     cfg = load_toml(args.config)
     for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration),
@@ -69,10 +69,7 @@ def load_config(args):
         if val is not None:
             cfg.setdefault(sec, {})[key] = val
     cfg = validate_tuning(cfg)
-    init = cfg["train"]["init"]
-    if not os.path.isabs(init) and not os.path.exists(init):
-        alt = os.path.join(os.path.dirname(os.path.abspath(args.config)), os.path.basename(init))
-        init = alt if os.path.exists(alt) else init
+    init = find_config(cfg["train"]["init"], beside=find_config(args.config))
     name, table = load_gain_file(init)
     import numpy as np
 
@@ -187,7 +184,7 @@ def save_checkpoint(path, tuner, state, fingerprint):
     import jax
     import numpy as np
 
-    from tuning.config import atomic_write
+    from marse_jax.config import atomic_write
 
     leaves = jax.tree.leaves((state["theta"], state["opt"]))
     buf = io.BytesIO()
@@ -202,7 +199,7 @@ def load_checkpoint(path, tuner, fingerprint):
     import jax.numpy as jnp
     import numpy as np
 
-    from tuning.config import ConfigError
+    from marse_jax.config import ConfigError
 
     if not os.path.exists(path):
         raise ConfigError(f"--resume: no checkpoint {path!r}; run without --resume first")
@@ -269,7 +266,7 @@ def make_evaluator(cfg, n_seeds, mode):
 def write_outputs(args, cfg, tuner, state, evals, timing, baseline=None):
     import numpy as np
 
-    from tuning.config import atomic_write, gain_file_text
+    from marse_jax.config import atomic_write, gain_file_text
 
     stem = args.out[: -len(".toml")]
     g = tuner.gains(state)
@@ -405,7 +402,7 @@ def main(argv=None):
 
     use_all_cpu_cores()  # before JAX starts: one host device per core, the batch is split over them
     cpu_codegen_flags()
-    from tuning.config import ConfigError
+    from marse_jax.config import ConfigError
 
     try:
         cfg, init_table = load_config(args)

@@ -22,6 +22,33 @@ class ConfigError(ValueError):
     """A config value that cannot be used; the message names the key and the fix."""
 
 
+def shipped_config(name: str) -> str | None:
+    """The path of ``configs/<name>`` as shipped with the package (inside it in a wheel install,
+    beside it in a source tree), or None."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    for folder in (os.path.join(here, "configs"), os.path.join(os.path.dirname(here), "configs")):
+        path = os.path.join(folder, name)
+        if os.path.isfile(path):
+            return path
+    return None
+
+
+def find_config(path: str, beside: str | None = None) -> str:
+    """Where to read ``path`` from: itself if it exists; a relative path that does not also in the
+    folder of the file ``beside`` (a config's ``train.init``, by its file name); a missing
+    ``configs/NAME.toml`` or ``NAME.toml`` in the copies shipped with the package (so that the
+    defaults work from any folder). Else ``path`` unchanged (its reader reports it missing)."""
+    if os.path.isabs(path) or os.path.exists(path):
+        return path
+    if beside is not None:
+        alt = os.path.join(os.path.dirname(os.path.abspath(beside)), os.path.basename(path))
+        if os.path.exists(alt):
+            return alt
+    if os.path.dirname(os.path.normpath(path)) in ("", "configs"):
+        return shipped_config(os.path.basename(path)) or path
+    return path
+
+
 DEFAULTS = {
     "scenario": {
         "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 1.0, "mode": "sampled",
@@ -181,6 +208,7 @@ def validate_gains_table(table: dict, where: str = "gains") -> dict:
 
 
 def load_toml(path: str) -> dict:
+    path = find_config(path)
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
