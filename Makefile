@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: main test test-slow bench paper demo tune10
+.PHONY: main test test-slow bench paper demo tune10 vs-baselines
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,12 +27,16 @@ test-slow: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(VENV)/bin/marse-demo --out results/demo
 
-# configs/gpu.toml's 10 s horizon on a CPU: truncated backpropagation (1 s windows) against the whole gradient
+# The default scenario's gradient by truncated windows (the default) against the whole 10 s gradient
+# and a smoothed plant sign (docs/tuning.md)
 tune10: $(VENV)/.installed
-	$(VENV)/bin/marse-tune --config configs/cpu10.toml --out results/tune10/window1.toml --no-baseline --force
-	$(VENV)/bin/marse-tune --config configs/cpu10.toml --grad-window 0 --out results/tune10/whole.toml --no-baseline --force
-	$(VENV)/bin/marse-tune --config configs/cpu10.toml --friction-smooth 0.01 --out results/tune10/window1_smooth.toml --no-baseline --force
-	$(VENV)/bin/marse-tune --config configs/cpu10_sample3.toml --out results/tune10/window1_sample3.toml --no-baseline --force
+	$(VENV)/bin/marse-tune --out results/tune10/window1.toml --force
+	$(VENV)/bin/marse-tune --grad-window 0 --out results/tune10/whole.toml --force
+	$(VENV)/bin/marse-tune --friction-smooth 0.01 --out results/tune10/window1_smooth.toml --force
+
+# Gradient tuning against CMA-ES and random search at equal wall-clock, 10 training seeds (~45 min on 2 cores)
+vs-baselines: $(VENV)/.installed
+	$(PY) benchmarks/tuner_vs_baselines.py --force
 
 paper: $(VENV)/.installed
 	$(VENV)/bin/marse-reproduce --out results/paper --force

@@ -2,6 +2,7 @@
 plant (closed-form LQR), step rejection, and resumption giving the uninterrupted result."""
 import os
 import sys
+import types
 
 import jax
 import jax.numpy as jnp
@@ -114,9 +115,28 @@ TOY_INIT = dict(kp=2.0, ki=0.0, kd=1.0, mu=0.5, alpha=0.0, lam=0.0, ks=0.0)
 
 
 def _toy_tuner(steps=150, vg=None):
+    """The tuner on the toy plant: an objective over theta = (log kp, log kd)."""
     cfg = C.validate_tuning({"train": {"steps": steps, "learning_rate": 0.1, "tune": ["kp", "kd"], "per_joint": False}})
     base = mj.make_gains(**TOY_INIT)
-    return T.Tuner(cfg, TOY_INIT, value_and_grad=vg or _lqr_toy(base))
+    vg = vg or _lqr_toy(base)
+    as_dict = lambda v: {"kp": v[0], "kd": v[1]}
+
+    def loss_and_aux(v, key, phi):  # the toy's value_and_grad, as the tuner differentiates it
+        @jax.custom_vjp
+        def f(v):
+            return vg(as_dict(v), key, phi)[0]
+
+        def fwd(v):
+            out, g = vg(as_dict(v), key, phi)
+            return out, jnp.stack([g["kp"], g["kd"]])
+
+        f.defvjp(fwd, lambda g, ct: (g * ct[0],))
+        return f(v)
+
+    theta0 = jnp.stack([jnp.log(base.kp[0]), jnp.log(base.kd[0])])
+    gains = lambda v: {k: getattr(L.from_theta(as_dict(v), base), k) for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}
+    obj = types.SimpleNamespace(theta0=theta0, loss_and_aux=loss_and_aux, gains=gains)
+    return T.Tuner(cfg, obj)
 
 
 def _run(tuner, state, until):
@@ -131,12 +151,12 @@ def test_tuner_recovers_lqr_gains_on_a_toy_plant():
     g = tuner.gains(state)
     kp_star = 1 / np.sqrt(R_WEIGHT)
     kd_star = np.sqrt(2 * kp_star)
-    np.testing.assert_allclose(float(g.kp[0]), kp_star, rtol=0.01)
-    np.testing.assert_allclose(float(g.kd[0]), kd_star, rtol=0.01)
+    np.testing.assert_allclose(float(g["kp"][0]), kp_star, rtol=0.01)
+    np.testing.assert_allclose(float(g["kd"][0]), kd_star, rtol=0.01)
     h = state["history"]
     assert h[-1]["loss"] < 0.5 * h[0]["loss"]
     # Untuned gains stay where they were.
-    np.testing.assert_array_equal(np.asarray(g.ki), 0.0)
+    np.testing.assert_array_equal(np.asarray(g["ki"]), 0.0)
 
 
 def test_a_step_with_nan_or_divergence_is_rejected_not_applied():
@@ -155,13 +175,12 @@ def test_a_step_with_nan_or_divergence_is_rejected_not_applied():
     thetas = []
     for _ in range(6):
         state, rec = tuner.step(state)
-        thetas.append(jax.tree.map(np.asarray, state["theta"]))
+        thetas.append(np.asarray(state["theta"]))
     acc = [r["accepted"] for r in state["history"]]
     assert acc == [True, True, False, True, False, True]
-    for k in thetas[1]:
-        np.testing.assert_array_equal(thetas[2][k], thetas[1][k])  # rejected: unchanged
-        np.testing.assert_array_equal(thetas[4][k], thetas[3][k])
-        assert np.all(np.isfinite(thetas[5][k]))
+    np.testing.assert_array_equal(thetas[2], thetas[1])  # rejected: unchanged
+    np.testing.assert_array_equal(thetas[4], thetas[3])
+    assert np.all(np.isfinite(thetas[5]))
     assert state["lr_scale"] == 0.25
 
 
@@ -174,8 +193,7 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
     T.save_checkpoint(ck, first, s_half, "fp")
     second = _toy_tuner(steps=12)  # a new process would build a new tuner
     s_res = _run(second, T.load_checkpoint(ck, second, "fp"), 12)
-    for k in s_full["theta"]:
-        np.testing.assert_array_equal(np.asarray(s_res["theta"][k]), np.asarray(s_full["theta"][k]))
+    np.testing.assert_array_equal(np.asarray(s_res["theta"]), np.asarray(s_full["theta"]))
     assert [r["loss"] for r in s_res["history"]] == [r["loss"] for r in s_full["history"]]
     with pytest.raises(C.ConfigError, match="another config"):
         T.load_checkpoint(ck, second, "other")
@@ -190,7 +208,7 @@ def test_cli_interrupted_and_resumed_writes_the_uninterrupted_gains(tmp_path, mo
     cfg.write_text(f'[scenario]\ncontroller = "PID"\nduration = 0.02\n[train]\ninit = "{init}"\nsteps = 4\nseeds = 2\n'
                    'tune = ["kp", "kd"]\n')
     a, b = tmp_path / "a" / "g.toml", tmp_path / "b" / "g.toml"
-    T.main(["--config", str(cfg), "--out", str(a), "--no-report", "--no-baseline"])
+    T.main(["--config", str(cfg), "--out", str(a), "--no-report",])
 
     real_step = T.Tuner.step
 
@@ -201,27 +219,27 @@ def test_cli_interrupted_and_resumed_writes_the_uninterrupted_gains(tmp_path, mo
 
     monkeypatch.setattr(T.Tuner, "step", dying_step)
     with pytest.raises(SystemExit) as exc:  # Ctrl-C: where the checkpoint is and how to resume, no traceback
-        T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline"])
+        T.main(["--config", str(cfg), "--out", str(b), "--no-report",])
     assert exc.value.code == 130
     err = capsys.readouterr().err
     ck = str(b) + ".ckpt.npz"
-    assert ck in err and f"--out {b} --no-report --no-baseline --resume" in err
+    assert ck in err and f"--out {b} --no-report --resume" in err
     assert not b.exists()  # only the checkpoint, no half-written gain file
     monkeypatch.setattr(T.Tuner, "step", real_step)
     # an edited initial gain file does not resume from the old run's checkpoint
     init.write_text(init.read_text().replace("kp = 20.0", "kp = 21.0"))
     with pytest.raises(SystemExit) as exc:
-        T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline", "--resume"])
+        T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--resume"])
     assert exc.value.code == 2 and "initial gains" in capsys.readouterr().err
     init.write_text(init.read_text().replace("kp = 21.0", "kp = 20.0"))
     # a truncated checkpoint is reported as such
     good = open(ck, "rb").read()
     open(ck, "wb").write(good[: len(good) // 2])
     with pytest.raises(SystemExit) as exc:
-        T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline", "--resume"])
+        T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--resume"])
     assert exc.value.code == 2 and "corrupt or truncated" in capsys.readouterr().err
     open(ck, "wb").write(good)
-    T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--no-baseline", "--resume"])
+    T.main(["--config", str(cfg), "--out", str(b), "--no-report", "--resume"])
     assert a.read_text() == b.read_text()
     assert not os.path.exists(ck)  # removed after the successful run
     assert sorted(os.listdir(b.parent)) == ["g.loss.png", "g.report.json", "g.report.md", "g.toml"]  # no temporaries left
@@ -233,7 +251,8 @@ from jax.flatten_util import ravel_pytree
 jax.config.update("jax_enable_x64", True)
 import marse_jax as mj
 from marse_jax import sharding
-from marse_jax import config as C, loss as L
+from marse_jax import config as C
+from tuning import loss as L
 _, table = C.load_gain_file("configs/tune_init.toml")
 base = mj.make_gains(**table)
 cfg = C.validate_tuning({"scenario": {"duration": 0.1}, "train": {"seeds": 4}})
@@ -347,7 +366,7 @@ def test_cli_runs_the_gpu_config_with_the_fused_kernel(tmp_path):
                    .replace('init = "configs/tune_init.toml"', f'init = "{os.path.join(ROOT, "configs", "tune_init.toml")}"'))
     out = tmp_path / "g.toml"
     T.main(["--config", str(cfg), "--out", str(out), "--steps", "2", "--seeds", "2", "--duration", "0.256",
-            "--grad-window", "0.128", "--no-report", "--no-baseline"])
+            "--grad-window", "0.128", "--no-report",])
     gains = tomllib.loads(out.read_text())["gains"]
     assert all(np.all(np.isfinite(np.asarray(v, float))) for v in gains.values())
 

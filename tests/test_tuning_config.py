@@ -79,7 +79,7 @@ def test_bad_tuning_config_names_the_key(cfg_text, key):
 
 
 def test_shipped_configs_are_valid():
-    for name in ("default.toml", "gpu.toml", "cpu10.toml"):
+    for name in ("default.toml", "gpu.toml"):
         C.validate_tuning(C.load_toml(os.path.join(ROOT, "configs", name)))
     for name in ("paper.toml", "tune_init.toml"):
         ctrl, table = C.load_gain_file(os.path.join(ROOT, "configs", name))

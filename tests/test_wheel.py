@@ -46,7 +46,7 @@ def test_wheel_installs_and_runs_from_any_folder(tmp_path):
 
     old = os.umask(0o022)
     try:
-        _run([env_dir / "bin" / "marse-tune", "--steps", "1", "--seeds", "1", "--duration", "0.05", "--no-report", "--no-baseline"],
+        _run([env_dir / "bin" / "marse-tune", "--steps", "1", "--seeds", "1", "--duration", "0.05", "--no-report"],
              cwd=work, env=env)
         gains = work / "results" / "tuned" / "default.toml"
         assert gains.is_file()

@@ -45,7 +45,6 @@ def _parse(argv):
                     help="override train.window_sample (parallel windows: differentiate M of them per rollout, scaled; 0: all)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt.npz")
     ap.add_argument("--no-report", action="store_true", help="skip the held-out evaluation (tests)")
-    ap.add_argument("--no-baseline", action="store_true", help="skip the CMA-ES baseline at equal rollout budget")
     args = ap.parse_args(argv)
     if args.out is None:
         args.out = os.path.join("results", "tuned", os.path.splitext(os.path.basename(args.config))[0] + ".toml")
@@ -96,37 +95,23 @@ def load_config(args):
 class Tuner:
     """The optimisation state and its step, as pure functions compiled once.
 
-    ``value_and_grad(theta, key, phi) -> ((loss, (costs, n_diverged)), grad)`` defaults to the
-    gradient of the scenario's batch loss (tuning/loss.py); another one (a toy plant in the tests)
-    runs through the same optimiser, schedule, annealing and step rejection."""
+    Minimises ``objective`` (tuning/objective.py: ``theta0``, ``loss_and_aux(theta, key, phi) ->
+    (loss, (costs, n_diverged))``, ``gains``) by Adam; a toy objective (the tests' closed-form
+    plant) runs through the same optimiser, schedule, annealing and step rejection."""
 
-    def __init__(self, cfg, init_table, value_and_grad=None):
+    def __init__(self, cfg, objective):
         import jax
         import jax.numpy as jnp
         import optax
 
-        import marse_jax as mj
-        from tuning import loss as L
-
-        self.cfg, self.jax, self.jnp, self.L = cfg, jax, jnp, L
+        self.cfg, self.jax, self.jnp, self.objective = cfg, jax, jnp, objective
         t = cfg["train"]
-        self.base = mj.make_gains(dtype=jnp.dtype(cfg["scenario"]["dtype"]), **init_table)  # theta, Adam in the rollouts' dtype
-        mj.validate_gains(self.base)
-        self.theta0 = L.to_theta(self.base, t["tune"], t["per_joint"])
+        self.theta0 = objective.theta0
         self.steps = t["steps"]
         schedule = optax.cosine_decay_schedule(t["learning_rate"], max(1, self.steps), alpha=0.1)
         self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), optax.scale_by_adam(), optax.scale_by_schedule(schedule), optax.scale(-1.0))
         self.key = jax.random.PRNGKey(t["seed"])
-        if value_and_grad is None:
-            self.sc = L.make_scenario(cfg)
-            sc, base = self.sc, self.base
-
-            def value_and_grad(theta, key, phi):
-                plants, keys, _ = L.draw(key, t["seeds"], sc)
-                # split over the CPU cores or GPUs by batch_loss (sharding.vmap_sharded)
-                return jax.value_and_grad(L.batch_loss, has_aux=True)(theta, base, plants, keys, phi, sc)
-
-        self._vg = jax.jit(value_and_grad)
+        value_and_grad = jax.value_and_grad(objective.loss_and_aux, has_aux=True)
         from jax.sharding import NamedSharding, PartitionSpec
 
         from marse_jax.sharding import batch_mesh
@@ -139,7 +124,7 @@ class Tuner:
             optimiser state unchanged). Eager, the norm, the test and the update were ~40 small
             dispatches, ~3 ms a step on a 2-core CPU host, while a GPU waits (benchmarks/step_overhead.py)."""
             (loss, (costs, ndiv)), grad = value_and_grad(theta, jax.random.fold_in(self.key, k), phi)
-            gnorm = optax.global_norm(grad)
+            gnorm = optax.tree.norm(grad)
             ok = jnp.isfinite(loss) & jnp.isfinite(gnorm) & (ndiv == 0)
             upd, opt1 = self.opt.update(grad, opt, theta)
             theta1 = optax.apply_updates(theta, jax.tree.map(lambda u: u * lr_scale, upd))
@@ -147,6 +132,25 @@ class Tuner:
             return keep(theta1, theta), keep(opt1, opt), (loss, gnorm, ndiv, ok)
 
         self._train = jax.jit(train_step)
+
+    def _args(self, state):
+        jnp = self.jnp
+        k = state["step"]
+        # One placement for theta at every step (replicated over the devices): the first theta and
+        # the step's outputs would otherwise differ in sharding, and each change recompiles.
+        theta, opt = self.jax.device_put((state["theta"], state["opt"]), self._replicated)
+        return theta, opt, jnp.asarray(k, jnp.uint32), jnp.asarray(self.phi(k)), jnp.asarray(state["lr_scale"])
+
+    def compile(self, state) -> int:
+        """Compile the step ahead of time (the first step's compile, not an extra one) and return
+        XLA's estimate of the bytes it needs: arguments, outputs and temporaries, on every device."""
+        compiled = self._train.lower(*self._args(state)).compile()
+        self._train = compiled
+        m = compiled.memory_analysis()
+        if m is None:
+            return 0
+        per_device = m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes
+        return per_device * (self.jax.local_device_count() if self.jax.default_backend() == "cpu" else 1)
 
     def phi(self, step):
         t = self.cfg["train"]
@@ -158,13 +162,9 @@ class Tuner:
                 "history": []}
 
     def step(self, state):
-        jax, jnp = self.jax, self.jnp
         k = state["step"]
-        # One placement for theta at every step (replicated over the devices): the first theta and
-        # the step's outputs would otherwise differ in sharding, and each change recompiles.
-        theta, opt = jax.device_put((state["theta"], state["opt"]), self._replicated)
-        theta, opt, out = self._train(theta, opt, jnp.asarray(k, jnp.uint32), jnp.asarray(self.phi(k)), jnp.asarray(state["lr_scale"]))
-        loss, gnorm, ndiv, ok = jax.device_get(out)  # the one wait for the device per step
+        theta, opt, out = self._train(*self._args(state))
+        loss, gnorm, ndiv, ok = self.jax.device_get(out)  # the one wait for the device per step
         ok = bool(ok)
         rec = {"step": k, "loss": float(loss), "grad_norm": float(gnorm), "diverged": int(ndiv), "accepted": ok,
                "phi": self.phi(k)}
@@ -173,8 +173,9 @@ class Tuner:
         state["step"] = k + 1
         return state, rec
 
-    def gains(self, state):
-        return self.L.from_theta(state["theta"], self.base)
+    def gains(self, state) -> dict:
+        """The gains of ``state``: {name: (7,) array}."""
+        return self.objective.gains(state["theta"])
 
 
 # ---- checkpoints ---------------------------------------------------------------------------------
@@ -233,7 +234,9 @@ def make_evaluator(cfg, n_seeds, mode):
 
     sc = L.make_scenario(cfg, mode=mode, dtype="float64")  # float64 whatever the training dtype
     sc = sc._replace(loop=sc.loop._replace(checkpoint_every=0))
-    key = jax.random.fold_in(jax.random.PRNGKey(cfg["train"]["seed"]), 10**6)  # training uses folds 0..steps-1
+    from tuning.objective import HELDOUT_FOLD
+
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg["train"]["seed"]), HELDOUT_FOLD)  # the objective's held-out draws
     plants, keys, _ = L.draw(key, n_seeds, sc)
 
     plants, keys = jax.device_put((plants, keys))
@@ -250,7 +253,7 @@ def make_evaluator(cfg, n_seeds, mode):
         costs, div, m, t_div, j_div = run(jax.tree.map(lambda x: jax.numpy.asarray(x, jax.numpy.float64), gains))
         div = np.asarray(div)
         ok = ~div
-        res = {"mode": mode, "n": int(n_seeds), "diverged": int(div.sum())}
+        res = {"mode": mode, "n": int(n_seeds), "diverged": int(div.sum()), "costs": np.asarray(costs).tolist()}
         if div.any():
             first = int(np.argmin(np.asarray(t_div)))
             res["first_divergence"] = {"time_s": float(np.asarray(t_div)[first]), "joint": int(np.asarray(j_div)[first]) + 1}
@@ -263,27 +266,33 @@ def make_evaluator(cfg, n_seeds, mode):
     return evaluate
 
 
-def write_outputs(args, cfg, tuner, state, evals, timing, baseline=None):
-    import numpy as np
-
+def write_outputs(args, cfg, tuner, state, evals, timing):
     from marse_jax.config import atomic_write, gain_file_text
+    from tuning.objective import as_table
 
     stem = args.out[: -len(".toml")]
-    g = tuner.gains(state)
-    table = {k: np.asarray(getattr(g, k)).tolist() for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}
+    table = as_table(tuner.gains(state))
     hist = state["history"]
     text = gain_file_text(cfg["scenario"]["controller"], table,
                           meta={"config": args.config, "steps": state["step"], "final_loss": hist[-1]["loss"] if hist else float("nan")},
                           comment=f"Written by marse-tune from {args.config}; see {os.path.basename(stem)}.report.md")
     report = {"config": cfg, "history": hist, "timing": timing, "wall_time_s": timing["wall_s"], "evaluation": evals,
-              "tuned_gains": table, "cma_es": baseline}
-    md = report_markdown(cfg, hist, evals, timing, args, baseline)
+              "tuned_gains": table, "joints_worse": joints_worse(evals)}
+    md = report_markdown(cfg, hist, evals, timing, args)
     png = loss_png(hist)
     atomic_write(stem + ".report.json", json.dumps(report, indent=1, default=float))
     atomic_write(stem + ".report.md", md)
     if png is not None:
         atomic_write(stem + ".loss.png", png, mode="wb")
     atomic_write(args.out, text)  # last: a gain file stands beside its own report
+
+
+def joints_worse(evals) -> list:
+    """The joints (1-7) whose held-out RMSE is higher with the tuned gains than with the initial ones."""
+    t, i = evals.get("tuned", {}), evals.get("initial", {})
+    if "rmse" not in t or "rmse" not in i:
+        return []
+    return [j + 1 for j, (a, b) in enumerate(zip(t["rmse"], i["rmse"])) if a > b]
 
 
 def loss_png(hist):
@@ -321,45 +330,53 @@ def window_count(cfg):
     return gradient_windows(sc.loop, sc.options, sc.controller, sc.duration)
 
 
-def report_markdown(cfg, hist, evals, timing, args, baseline=None):
+def report_markdown(cfg, hist, evals, timing, args):
+    import numpy as np
+
     def fmt(v):
         return "[" + ", ".join(f"{x:.3g}" for x in v) + "]"
 
     wall = timing["wall_s"]
-    t = cfg["train"]
-    lines = [f"# marse-tune report: {args.out}", "", f"Config `{args.config}`: {cfg['scenario']['controller']} on "
-             f"`{cfg['scenario']['reference']}`, {cfg['scenario']['duration']:g} s rollouts, {t['seeds']} rollouts per step "
+    t, sc = cfg["train"], cfg["scenario"]
+    lines = [f"# marse-tune report: {args.out}", "", f"Config `{args.config}`: {sc['controller']} on "
+             f"`{sc['reference']}`, {sc['duration']:g} s rollouts, {sc['mode']} mode, {t['seeds']} rollouts per step "
              f"(plant draw + noise seed each), {len(hist)} Adam steps ({sum(not r['accepted'] for r in hist)} rejected). "
              f"Wall time {wall:.0f} s in all"
-             + (f" (first step, with the compile, {timing['first_step_s']:.0f} s; the other steps {timing['steps_s']:.0f} s)" if timing.get("first_step_s") else "")
-             + (f"; CMA-ES baseline {baseline['wall_time_s']:.0f} s" if baseline else "") + ".", ""]
+             + (f" (compile {timing['compile_s']:.0f} s; the steps {timing['steps_s'] + (timing['first_step_s'] or 0):.0f} s)"
+                if timing.get("compile_s") else "") + ".", ""]
     if hist:
         lines += [f"Training loss: {hist[0]['loss']:.4g} at step 0, {hist[-1]['loss']:.4g} at step {hist[-1]['step']}.", ""]
-    lines += ["Held-out evaluation (noise seeds and plant draws never used in training; exact sign):", "",
-              "| gains | mode | diverged / n | mean cost | RMSE per joint [rad] | peak torque [N m] |", "| --- | --- | --- | --- | --- | --- |"]
-    for name, by_mode in evals.items():
-        for mode, r in by_mode.items():
+    if evals:
+        n = next(iter(evals.values()))["n"]
+        lines += [f"Held-out evaluation: {n} rollouts of the whole {sc['duration']:g} s motion, plant draws and noise seeds "
+                  "never used in training, the controller's exact sign and the exact plant:", "",
+                  "| gains | diverged / n | mean cost | median cost | RMSE per joint [rad] | peak torque [N m] |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for name, r in evals.items():
             if "rmse" in r:
-                lines.append(f"| {name} | {mode} | {r['diverged']} / {r['n']} | {r['cost_mean']:.4g} | {fmt(r['rmse'])} | {fmt(r['peak_torque'])} |")
+                lines.append(f"| {name} | {r['diverged']} / {r['n']} | {r['cost_mean']:.4g} | {np.median(r['costs']):.4g} | "
+                             f"{fmt(r['rmse'])} | {fmt(r['peak_torque'])} |")
             else:
-                lines.append(f"| {name} | {mode} | {r['diverged']} / {r['n']} | all diverged | | |")
-    if "paper" in evals or baseline:
-        lines += ["", "Reproducibility: the paper row in sampled mode and the cma-es rows depend on the machine's "
-                  "floating-point rounding; the tuned and initial rows did not on the machines compared. A closed loop "
-                  "whose torques sit at their limits (the paper's gains in sampled mode: peak torque at the limit on every "
-                  "joint) is chaotic, so its cost changes with the last bits of the arithmetic, and CMA-ES, which ranks "
-                  "candidates by such costs, can take another path from its first generation on (README, "
-                  "\"Reproducibility of the report\")."]
-    if baseline:
-        lines += ["", f"`cma-es`: {baseline['method']}, {baseline['rollouts']} rollouts -- the gradient run's budget "
-                  f"({len(hist)} steps x {t['seeds']} rollouts; each gradient rollout also runs a backward pass). "
-                  f"Its population cost went {baseline['history'][0]['mean_cost']:.4g} -> {baseline['history'][-1]['mean_cost']:.4g} "
-                  f"over {len(baseline['history'])} generations."]
-    lines += ["", "The sampled mode is the scenario's (controller at "
-              f"{cfg['scenario']['control_rate']:g} Hz, torque saturated and held, backlash, the plant by "
-              f"{'RK4' if cfg['scenario']['integrator'] == 'rk4' else 'semi-implicit Euler'} x {cfg['scenario']['substeps']} per period); "
-              "the continuous mode (RK4) "
-              "drops saturation and backlash, which it cannot represent."]
+                first = r.get("first_divergence", {})
+                lines.append(f"| {name} | {r['diverged']} / {r['n']} | all diverged (first at {first.get('time_s', float('nan')):.3g} s, "
+                             f"joint {first.get('joint', '?')}) | | | |")
+        if "rmse" in evals.get("tuned", {}) and "rmse" in evals.get("initial", {}):
+            tu, ini = np.array(evals["tuned"]["rmse"]), np.array(evals["initial"]["rmse"])
+            worse = joints_worse(evals)
+            better = int(np.sum(np.array(evals["tuned"]["costs"]) < np.array(evals["initial"]["costs"])))
+            lines += ["", "Tuned against initial, joint by joint (RMSE ratio; above 1: worse):", "",
+                      "| joint | " + " | ".join(str(j + 1) for j in range(7)) + " |", "| --- |" + " --- |" * 7,
+                      "| tuned / initial | " + " | ".join(f"{a / b:.3g}" + (" **worse**" if a > b else "") for a, b in zip(tu, ini)) + " |", "",
+                      (f"**Joints {', '.join(map(str, worse))} track worse with the tuned gains.** " if worse else
+                       "Every joint tracks at least as well with the tuned gains. ")
+                      + f"The tuned gains cost less than the initial ones on {better} of the {n} held-out draws (the same draws for both)."]
+        if evals.get("paper", {}).get("diverged") == n:
+            lines += ["", "The paper's gains (its Table 3) were chosen for the continuous-time loop without saturation; in the "
+                      "sampled-data loop with torque limits they drive the torques to their limits within the first samples."]
+    lines += ["", f"Sampled mode: controller at {sc['control_rate']:g} Hz, torque saturated and held, backlash, the plant by "
+              f"{'RK4' if sc['integrator'] == 'rk4' else 'semi-implicit Euler'} x {sc['substeps']} per period."]
+    if t["grad_window_s"] > 0:
+        lines += ["", f"Training gradients: truncated backpropagation through windows of {t['grad_window_s']:g} s (train.grad_window_s)."]
     if t["window_sample"] > 0:
         nw = window_count(cfg)
         lines += ["", f"Training gradients differentiated {t['window_sample']} of the {nw} parallel gradient windows per rollout, "
@@ -369,7 +386,7 @@ def report_markdown(cfg, hist, evals, timing, args, baseline=None):
                   f"= {t['window_sample']} is not below their number (windows are rounded up to whole checkpoint blocks)."]
     if t["friction_smooth"] > 0:
         lines += ["", f"Training rollouts smoothed the plant's Coulomb sign as tanh(qd / {t['friction_smooth']:g} rad/s) "
-                  "(train.friction_smooth); every evaluation here and CMA-ES ran the exact plant."]
+                  "(train.friction_smooth); the held-out evaluation ran the exact plant."]
     lines += [""]
     return "\n".join(lines) + "\n"
 
@@ -392,7 +409,7 @@ def _train_one(tuner, state, timing, done_at_start):
     left = per * (tuner.steps - state["step"])
     print(f"step {rec['step']:4d}/{tuner.steps}  loss {rec['loss']:.5g}  |grad| {rec['grad_norm']:.3g}  phi {rec['phi']:.3g}"
           f"{'' if rec['accepted'] else '  REJECTED (' + str(rec['diverged']) + ' diverged)'}  {dt:.1f} s"
-          + ("  (includes compile)" if n_done == 1 else f"  ~{left:.0f} s left"), flush=True)
+          + ("" if n_done == 1 else f"  ~{left:.0f} s left"), flush=True)
     return state
 
 
@@ -421,7 +438,9 @@ def main(argv=None):
                              sort_keys=True, default=str)
     ckpt = args.out + ".ckpt.npz"
     t_start = time.perf_counter()
-    tuner = Tuner(cfg, init_table)
+    from tuning.objective import make_objective
+
+    tuner = Tuner(cfg, make_objective(cfg, init=init_table))
     try:
         state = load_checkpoint(ckpt, tuner, fingerprint) if args.resume else tuner.init_state()
     except ConfigError as exc:
@@ -436,6 +455,19 @@ def main(argv=None):
               "(windows are rounded up to whole checkpoint blocks): every window is differentiated", flush=True)
     done_at_start = state["step"]
     timing = {"first_step_s": None, "steps_s": 0.0}  # the first step includes the compile
+    if state["step"] < tuner.steps:
+        t0 = time.perf_counter()
+        need = tuner.compile(state)  # the first step's compile, ahead of time, with XLA's memory estimate
+        timing["compile_s"] = time.perf_counter() - t0
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        if need > 0.8 * have:
+            n = cfg["train"]["seeds"]
+            fit = max(0, int(n * 0.8 * have / need))
+            print(f"marse-tune: train.seeds = {n} rollouts of {cfg['scenario']['duration']:g} s need ~{need / 2**30:.1f} GiB per "
+                  f"gradient step (XLA's estimate), more than 80 % of this machine's {have / 2**30:.0f} GiB; about {fit} rollouts "
+                  "per step fit: lower --seeds, shorten --duration, or set train.checkpoint_every / train.grad_window_s",
+                  file=sys.stderr)
+            raise SystemExit(2)
     saved_at = time.perf_counter()
     try:
         while state["step"] < tuner.steps:
@@ -458,38 +490,22 @@ def main(argv=None):
             raise SystemExit(130) from None
         raise
     gains = tuner.gains(state)
-    final_table = {k: np.asarray(getattr(gains, k)) for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}
-    if not all(np.isfinite(v).all() for v in final_table.values()):
+    if not all(np.isfinite(np.asarray(v)).all() for v in gains.values()):
         print("marse-tune: the tuned gains are not finite; nothing written", file=sys.stderr)
         raise SystemExit(1)
-    evals, baseline = {}, None
-    if not args.no_baseline and tuner.steps > 0:
-        from tuning.cmaes_baseline import run_cmaes
-
-        budget = tuner.steps * cfg["train"]["seeds"]
-        print(f"CMA-ES baseline on the same loss (exact sign), {budget} rollouts (= steps x seeds of the gradient run)", flush=True)
-        tb = time.perf_counter()
-        theta_cma, hist_cma = run_cmaes(tuner.sc, tuner.base, tuner.theta0, budget, seed=cfg["train"]["seed"])
-        g_cma = tuner.L.from_theta(theta_cma, tuner.base)
-        baseline = {"method": "CMA-ES (cmaes library), distribution mean after the last generation", "rollouts": budget,
-                    "wall_time_s": time.perf_counter() - tb, "history": hist_cma,
-                    "gains": {k: np.asarray(getattr(g_cma, k)).tolist() for k in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks")}}
+    evals = {}
     if not args.no_report:
         n_eval = cfg["train"]["eval_seeds"]
-        cands = {"tuned": gains, "initial": tuner.base, "paper": mj.paper_gains()}  # configs/paper.toml's values, from the package
-        if baseline is not None:
-            cands["cma-es"] = g_cma
-        evaluators = {mode: make_evaluator(cfg, n_eval, mode) for mode in ("sampled", "continuous")}
+        initial = tuner.objective.gains(tuner.theta0)
+        cands = {"tuned": gains, "initial": initial, "paper": mj.paper_gains()._asdict()}
+        evaluate = make_evaluator(cfg, n_eval, cfg["scenario"]["mode"])
         for name, g in cands.items():
-            evals[name] = {}
-            for mode, evaluate in evaluators.items():
-                r = evaluate(g)
-                evals[name][mode] = r
-                print(f"held-out {name:8s} {mode:10s}: diverged {r['diverged']}/{r['n']}"
-                      + (f", mean cost {r['cost_mean']:.4g}, RMSE {np.array2string(np.array(r['rmse']), precision=4)}" if "rmse" in r else ""), flush=True)
+            evals[name] = r = evaluate(mj.make_gains(**{k: np.asarray(v, np.float64) for k, v in g.items()}))
+            print(f"held-out {name:8s}: diverged {r['diverged']}/{r['n']}"
+                  + (f", mean cost {r['cost_mean']:.4g}, RMSE {np.array2string(np.array(r['rmse']), precision=4)}" if "rmse" in r else ""), flush=True)
     wall = time.perf_counter() - t_start
     timing["wall_s"] = wall
-    write_outputs(args, cfg, tuner, state, evals, timing, baseline)
+    write_outputs(args, cfg, tuner, state, evals, timing)
     if os.path.exists(ckpt):
         os.remove(ckpt)  # the run is complete: nothing to resume
     print(f"marse-tune: wrote {args.out} ({wall:.0f} s)", flush=True)

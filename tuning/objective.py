@@ -1,0 +1,128 @@
+"""The tuning objective as a value for any optimiser: the one that ``marse-tune`` and every baseline
+of ``benchmarks/tuner_vs_baselines.py`` minimise.
+
+    obj = make_objective("configs/default.toml")
+    obj.loss(obj.theta0, jax.random.PRNGKey(0))          # one training batch's loss
+    jax.grad(obj.loss)(obj.theta0, key)                  # its gradient, (49,)
+    obj.evaluate(theta, obj.heldout_key, 64)             # held-out per-rollout costs
+    obj.gains(theta)                                     # {"kp": (7,), ...}: a gain file's [gains]
+
+``theta`` is a 1-D vector in the optimiser's space (tuning/loss.py): the log of every tuned positive
+gain and the log-odds of mu on (MU_LO, MU_HI), per joint or one per gain (``train.per_joint``), in
+the order of ``train.tune``. Untuned gains are the initial gain file's.
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import marse_jax as mj
+from marse_jax import config as C
+from marse_jax.controllers import GAIN_KEYS
+from tuning import loss as L
+
+HELDOUT_FOLD = 10**6  # held-out keys: fold_in(PRNGKey(train.seed), HELDOUT_FOLD); training steps use folds 0 .. steps - 1
+
+
+class Objective(NamedTuple):
+    """A tuning problem in a flat parameter space (module docstring)."""
+
+    theta0: jax.Array  # (P,) the initial gains' parameters
+    loss: Callable  # (theta, key, phi=None) -> scalar: one training batch (train.seeds draws), tanh(s / phi); phi None: train.phi_end
+    loss_and_aux: Callable  # (theta, key, phi) -> (loss, (per-rollout costs, number diverged))
+    evaluate: Callable  # (theta, key, n) -> (n,) float64 per-rollout costs, exact sign, exact plant; diverged: L.DIVERGED_COST
+    population: Callable  # (thetas (m, P), key, n) -> (m, n): every candidate on the same n draws (common random numbers), as evaluate
+    gains: Callable  # theta -> {name: (7,) array} for every gain (a gain file's [gains] table)
+    theta: Callable  # {name: number or (7,)} -> theta (untuned names must equal the initial ones' or are ignored)
+    heldout_key: jax.Array  # the key of the held-out draws (disjoint from the training keys)
+    scenario: L.Scenario  # the training rollouts' scenario
+    base: mj.Gains  # the initial gains
+
+
+def _layout(tune, per_joint):
+    size = 7 if per_joint else 1
+    return [(k, size) for k in tune]
+
+
+def make_objective(config, init: dict | None = None) -> Objective:
+    """The objective of a tuning config: a path, or a dict (validated here; a validated one passes
+    unchanged). ``init``: the initial gains' table (default: the config's ``train.init`` file)."""
+    if isinstance(config, (str, bytes)) or hasattr(config, "__fspath__"):
+        path = C.find_config(str(config))
+        cfg = C.validate_tuning(C.load_toml(path))
+        if init is None:
+            init = C.load_gain_file(C.find_config(cfg["train"]["init"], beside=path))[1]
+    else:
+        cfg = C.validate_tuning(config)
+        if init is None:
+            init = C.load_gain_file(cfg["train"]["init"])[1]
+    t = cfg["train"]
+    sc = L.make_scenario(cfg)
+    base = mj.make_gains(dtype=jnp.dtype(cfg["scenario"]["dtype"]), **init)
+    mj.validate_gains(base)
+    layout = _layout(t["tune"], t["per_joint"])
+
+    def unflatten(v):
+        out, i = {}, 0
+        for k, n in layout:
+            out[k] = v[i] if n == 1 else v[i:i + n]
+            i += n
+        return out
+
+    def flatten(d):
+        return jnp.concatenate([jnp.ravel(d[k]) for k, _ in layout])
+
+    theta0 = flatten(L.to_theta(base, t["tune"], t["per_joint"]))
+    phi_end = t["phi_end"]
+
+    def loss_and_aux(theta, key, phi):
+        plants, keys, _ = L.draw(key, t["seeds"], sc)
+        return L.batch_loss(unflatten(theta), base, plants, keys, phi, sc)
+
+    def loss(theta, key, phi=None):
+        return loss_and_aux(theta, key, jnp.asarray(phi_end if phi is None else phi))[0]
+
+    sc64 = L.make_scenario(cfg, dtype="float64")  # held-out rollouts in float64 whatever the training dtype
+    sc64 = sc64._replace(loop=sc64.loop._replace(checkpoint_every=0))
+    base64 = mj.make_gains(dtype=jnp.float64, **init)
+
+    from marse_jax.sharding import vmap_sharded
+
+    @jax.jit(static_argnums=2)
+    def evaluate(theta, key, n):
+        gains = L.from_theta(unflatten(jnp.asarray(theta, jnp.float64)), base64)
+        plants, keys, _ = L.draw(key, n, sc64)
+        return vmap_sharded(lambda g, p, k: L.rollout_cost(g, p, k, sc64, exact_sign=True)[0], plants, keys, consts=gains)
+
+    @jax.jit(static_argnums=2)
+    def population(thetas, key, n):
+        m = thetas.shape[0]
+        plants, keys, _ = L.draw(key, n, sc64)
+        rep = lambda x: jnp.broadcast_to(x[None], (m,) + x.shape).reshape((m * n,) + x.shape[1:])
+        plants, keys = jax.tree.map(rep, (plants, keys))
+        th = jnp.repeat(jnp.asarray(thetas, jnp.float64), n, axis=0)
+
+        def one(_, t, p, k):
+            return L.rollout_cost(L.from_theta(unflatten(t), base64), p, k, sc64, exact_sign=True)[0]
+
+        return vmap_sharded(one, th, plants, keys).reshape(m, n)
+
+    def gains(theta):
+        g = L.from_theta(unflatten(theta), base)
+        return {k: getattr(g, k) for k in GAIN_KEYS}
+
+    def to_theta(table):
+        g = mj.make_gains(dtype=base.kp.dtype, **{**{k: getattr(base, k) for k in GAIN_KEYS}, **table})
+        return flatten(L.to_theta(g, t["tune"], t["per_joint"]))
+
+    key = jax.random.fold_in(jax.random.PRNGKey(t["seed"]), HELDOUT_FOLD)
+    return Objective(theta0=theta0, loss=loss, loss_and_aux=loss_and_aux, evaluate=evaluate, population=population, gains=gains, theta=to_theta,
+                     heldout_key=key, scenario=sc, base=base)
+
+
+def as_table(gains: dict) -> dict:
+    """A gains dict (of :attr:`Objective.gains`) as plain lists, for a gain file."""
+    return {k: np.asarray(v, np.float64).tolist() for k, v in gains.items()}
