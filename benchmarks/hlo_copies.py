@@ -123,7 +123,9 @@ def main(argv=None):
     cfg, table = load_config(_parse(cli))
     if a.backend:
         cfg["scenario"]["backend"] = a.backend
-    tuner = Tuner(cfg, table)
+    from tuning.objective import make_objective
+
+    tuner = Tuner(cfg, make_objective(cfg, init=table))
     st = tuner.init_state()
     t0 = time.perf_counter()
     fn = tuner._vg
@@ -131,8 +133,7 @@ def main(argv=None):
         import tuning.loss as L
 
         def loss(theta, key, phi):
-            plants, keys, _ = L.draw(key, cfg["train"]["seeds"], tuner.sc)
-            return L.batch_loss(theta, tuner.base, plants, keys, phi, tuner.sc)[0]
+            return tuner.objective.loss(theta, key, phi)
 
         fn = jax.jit(loss)
     txt = fn.lower(st["theta"], jax.random.PRNGKey(0), jnp.asarray(tuner.phi(0))).compile().as_text()

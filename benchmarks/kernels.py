@@ -117,7 +117,7 @@ def main(argv=None):
     ap.add_argument("--gl-block", type=int, default=64)
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
-    ap.add_argument("--backend", default="native", choices=["native", "pallas", "fused"], help="rollout backend (pallas, fused: GPU)")
+    ap.add_argument("--backend", default="native", choices=["native", "pallas"], help="rollout backend (pallas: GPU)")
     ap.add_argument("--json")
     ap.add_argument("--hlo", help="also write the optimised HLO text here")
     args = ap.parse_args(argv)

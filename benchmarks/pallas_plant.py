@@ -86,7 +86,7 @@ def main(argv=None):
 
 
 def _closed_loop(n):
-    """Float32 native, pallas and fused closed loops against the float64 native one (see the docstring)."""
+    """Float32 native and pallas closed loops against the float64 native one (see the docstring)."""
     import numpy as np
 
     import marse_jax as mj
@@ -95,8 +95,7 @@ def _closed_loop(n):
     ref, ctrl = RF.hand_to_mouth(), mj.get_controller("NCFPIDSMC")
     keys = jax.random.split(jax.random.PRNGKey(0), n)
     trs = {}
-    for name, dt, be in (("native_f64", jnp.float64, "native"), ("native_f32", jnp.float32, "native"), ("pallas_f32", jnp.float32, "pallas"),
-                         ("fused_f32", jnp.float32, "fused")):
+    for name, dt, be in (("native_f64", jnp.float64, "native"), ("native_f32", jnp.float32, "native"), ("pallas_f32", jnp.float32, "pallas")):
         p = jax.tree.map(lambda x: jnp.asarray(x, dt), mj.add_human_arm(mj.etsmarse_params(), 75.0))
         g = mj.make_gains(dtype=dt, kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
         cfg = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5)

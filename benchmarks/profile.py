@@ -1,6 +1,6 @@
 """Where the closed loop's time goes, kernel by kernel: one profiled run of the suite's rollout.
 
-    python benchmarks/profile.py [--batch 65536] [--steps 256] [--backend fused] [--integrator euler] [--unroll 1] [--json FILE]
+    python benchmarks/profile.py [--batch 65536] [--steps 256] [--backend pallas] [--integrator euler] [--unroll 1] [--json FILE]
 
 Compiles and warms the rollout that ``benchmarks/suite.py`` times (NCFPIDSMC, sampled loop, L = 1000,
 GL blocks), then runs it once more under ``jax.profiler.trace`` and reads the trace back with
@@ -8,7 +8,7 @@ GL blocks), then runs it once more under ``jax.profiler.trace`` and reads the tr
 ``/device:GPU:0``) and every line of it (streams, "XLA Ops", ...) it sums the events' durations by
 name, and prints the top ones in ns per arm-step (total / (batch x steps)) with their share of the
 line. On a GPU the "XLA Ops" line names the HLO instructions (fusions, custom calls, copies) whose
-kernels ran, so the share of each piece of the step (the fused kernel, the blocks' flush, the per-step
+kernels ran, so the share of each piece of the step (the plant kernels, the blocks' flush, the per-step
 glue) is measured, not estimated; ``--hlo FILE`` writes the optimised HLO to look the names up in.
 On a CPU the host plane's XLA lines are read the same way (coarser: thunks, not kernels).
 """
@@ -58,7 +58,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=256)
     ap.add_argument("--gl-block", type=int, default=64)
     ap.add_argument("--integrator", default="euler", choices=["rk4", "euler"])
-    ap.add_argument("--backend", default="fused", choices=["native", "pallas", "fused"])
+    ap.add_argument("--backend", default="pallas", choices=["native", "pallas"])
     ap.add_argument("--unroll", type=int, default=1, help="LoopConfig.unroll: steps per compiled loop iteration")
     ap.add_argument("--top", type=int, default=12)
     ap.add_argument("--json")

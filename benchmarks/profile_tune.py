@@ -20,16 +20,9 @@ temporaries). Variants (each the config's scenario with one change):
 * ``vg_noremat``  -- value_and_grad without block rematerialisation (checkpoint_every 0);
 * ``vg_par_noremat`` -- parallel windows and no rematerialisation;
 * ``vg_whole``    -- value_and_grad of the whole rollout (grad_window 0);
-* ``forward_fused`` -- ``forward`` with the whole control period as one Pallas kernel per period
-                     (``backend="fused"``, marse_jax.pallas_loop; the draws' family compiled in);
-* ``vg_fused``    -- ``vg`` with ``backend="fused"``: every forward control period one kernel (the
-                     sequential pass and the windows' recomputation); its reverse mode is the
-                     Pallas plant's XLA control period;
 * ``vg_sample3``  -- ``vg`` differentiating 3 of the windows per rollout (train.window_sample = 3);
                      ``vg_sample1``, ``vg_sample5`` the same with 1 and 5 (the time against m: the
                      forward part and the cost per differentiated window);
-* ``forward_fused_b32``, ``vg_fused_b32`` -- the same with 32 arms per kernel program instead of
-                     128 (at 1024 rollouts: 32 programs instead of 8 on a GPU of 132 SMs);
 * ``vg_bgains``   -- ``vg`` with the gains handed to the vmapped rollouts as a batched argument
                      (broadcast) instead of a shared constant: the gains' cotangent then sums per
                      rollout in the backward loop and over the batch once, not at every step.
@@ -65,17 +58,11 @@ CHANGES = {
     "vg_noremat": ({"checkpoint_every": 0}, True),
     "vg_whole": ({"grad_window_s": 0.0}, True),
     "vg_bgains": ({}, True),
-    "forward_fused": ({"grad_window_s": 0.0}, False),
-    "vg_fused": ({}, True),
-    "forward_fused_b32": ({"grad_window_s": 0.0}, False),
-    "vg_fused_b32": ({}, True),
     "vg_all": ({"window_sample": 0}, True),
     "vg_sample1": ({"window_sample": 1, "parallel_windows": True}, True),
     "vg_sample3": ({"window_sample": 3, "parallel_windows": True}, True),
     "vg_sample5": ({"window_sample": 5, "parallel_windows": True}, True),
 }
-SCENARIO = {k: {"backend": "fused"} for k in CHANGES if "fused" in k}  # variants that also change the scenario's fields
-FUSED_BLOCK = {"forward_fused_b32": 32, "vg_fused_b32": 32}  # arms per program of the fused kernel (default pallas_loop.BLOCK)
 
 
 def main(argv=None):
@@ -118,17 +105,13 @@ def main(argv=None):
           f"{cfg0['scenario']['duration']} s ({periods} periods), grad window {t['grad_window_s']} s"
           f"{' parallel' if t['parallel_windows'] else ''}, checkpoint every {t['checkpoint_every']}", flush=True)
     rows, comps = {}, {}
-    from marse_jax import pallas_loop
-
-    BLOCK0 = pallas_loop.BLOCK
     for name in args.variants + ([args.trace] if args.trace and args.trace not in args.variants else []):
         change, grad = CHANGES[name]
         cfg = copy.deepcopy(cfg0)
         cfg["train"].update(change)
         if not (cfg["train"]["parallel_windows"] and cfg["train"]["grad_window_s"] > 0):
             cfg["train"]["window_sample"] = 0  # (configs/gpu.toml samples windows of its parallel windows)
-        sc = L.make_scenario(cfg)._replace(**SCENARIO.get(name, {}))
-        pallas_loop.BLOCK = FUSED_BLOCK.get(name, BLOCK0)
+        sc = L.make_scenario(cfg)
         plants, keys, _ = L.draw(key, t["seeds"], sc)
 
         def loss(th, plants=plants, keys=keys, sc=sc, batched=name == "vg_bgains"):

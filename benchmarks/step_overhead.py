@@ -31,11 +31,17 @@ def main(argv=None):
 
     cfg, table = load_config(_parse(["--config", a.config, "--out", "/tmp/step_overhead.toml"]))
 
-    def vg(theta, key, phi):
-        loss = sum(jnp.sum(x**2) for x in jax.tree.leaves(theta))
-        return (loss, (jnp.zeros(4), jnp.asarray(0))), jax.tree.map(lambda x: 2 * x, theta)
+    import types
 
-    tuner = Tuner(cfg, table, value_and_grad=vg)
+    from tuning.objective import make_objective
+
+    obj = make_objective(cfg, init=table)
+
+    def loss_and_aux(theta, key, phi):  # a trivial objective of the same parameters: the step's overhead alone
+        loss = jnp.sum(theta**2)
+        return loss, (jnp.zeros(4), jnp.asarray(0))
+
+    tuner = Tuner(cfg, types.SimpleNamespace(theta0=obj.theta0, loss_and_aux=loss_and_aux, gains=obj.gains))
     st = tuner.init_state()
     t0 = time.perf_counter()
     st, _ = tuner.step(st)

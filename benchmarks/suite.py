@@ -226,7 +226,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=256, help="arm-steps per rollout (a multiple of --gl-block: the loop pads to whole blocks)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx ours-ffi ours-pallas ours-fused mjx mujoco numpy")
+    ap.add_argument("--skip", nargs="*", default=[], help="any of ours ours-mjx ours-ffi ours-pallas mjx mujoco numpy")
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"], help="plant step of ours (and of MuJoCo, MJX)")
     ap.add_argument("--gl-block", type=int, default=64, help="ControlOptions.gl_block of ours (0: one ring-buffer GL sum per step)")
     ap.add_argument("--unroll", type=int, default=1, help="steps per compiled loop iteration, of ours (LoopConfig.unroll) and of the MJX loop alike")
@@ -250,18 +250,17 @@ def main(argv=None):
           f"{args.integrator}, gl_block {args.gl_block}")
     if gpu and "ours-ffi" not in args.skip:
         args.skip.append("ours-ffi")  # the ffi plant is a CPU kernel
-    for name in ("ours-pallas", "ours-fused"):
+    for name in ("ours-pallas",):
         if not gpu and name not in args.skip:
             args.skip.append(name)  # off a GPU Pallas runs in its interpreter: correct, not a benchmark
     # (printed name, --skip name, key of its rate in a row, has a compile time)
     columns = [(n, k, c) for n, sk, k, c in (("ours", "ours", "ours", True), ("ours-mjx", "ours-mjx", "ours_mjx", True),
                                              ("ours-ffi", "ours-ffi", "ours_ffi", True), ("ours-pallas", "ours-pallas", "ours_pallas", True),
-                                             ("ours-fused", "ours-fused", "ours_fused", True),
                                              ("mjx-pd", "mjx", "mjx_pd", True), ("mujoco-c", "mujoco", "mujoco_c", False))
                if sk not in args.skip]
-    ratios = [(a, b) for a in ("ours", "ours_ffi", "ours_pallas", "ours_fused") for b in ("mjx_pd", "mujoco_c")
+    ratios = [(a, b) for a in ("ours", "ours_ffi", "ours_pallas") for b in ("mjx_pd", "mujoco_c")
               if any(k == a for _, k, _ in columns) and any(k == b for _, k, _ in columns)]
-    short = {"ours": "ours", "ours_ffi": "ffi", "ours_pallas": "pallas", "ours_fused": "fused", "mjx_pd": "mjx", "mujoco_c": "C"}
+    short = {"ours": "ours", "ours_ffi": "ffi", "ours_pallas": "pallas", "mjx_pd": "mjx", "mujoco_c": "C"}
     print(" | ".join([f"{'batch':>7}"] + [f"{n:>10}" + (f" {'(compile)':>9}" if c else "") for n, _, c in columns]
                      + ([" ".join(f"{short[a] + '/' + short[b]:>9}" for a, b in ratios)] if ratios else []) + ["roofline"]))
     rows = []
@@ -282,12 +281,12 @@ def main(argv=None):
                 bound = min(peak_flops / max(cost["flops"], 1e-30), peak_bw / max(cost["bytes"], 1e-30))
                 row["roofline_steps_per_s"] = bound
                 row["roofline_fraction"] = r / bound
-        for name, backend in (("ours-mjx", "mjx"), ("ours-ffi", "ffi"), ("ours-pallas", "pallas"), ("ours-fused", "fused")):
+        for name, backend in (("ours-mjx", "mjx"), ("ours-ffi", "ffi"), ("ours-pallas", "pallas")):
             if name not in args.skip:
                 c, r, _ = ours(B, args.steps, dtype, args.reps, backend=backend, integrator=args.integrator, gl_block=args.gl_block,
                                unroll=args.unroll)
                 row.update({f"ours_{backend}_steps_per_s": r, f"ours_{backend}_compile_s": c})
-        for k in ("pallas", "fused"):
+        for k in ("pallas",):
             if "roofline_steps_per_s" in row and row.get(f"ours_{k}_steps_per_s"):
                 # the same arithmetic asked of the device, in fewer kernels: the same bound
                 row[f"{k}_roofline_fraction"] = row[f"ours_{k}_steps_per_s"] / row["roofline_steps_per_s"]
@@ -301,7 +300,7 @@ def main(argv=None):
         g = lambda k: row.get(k)
         fmt = lambda v: f"{v:10.3g}" if v else f"{'-':>10}"
         roof = (f"{100 * row['roofline_fraction']:.1f} % of {row['roofline_steps_per_s']:.3g}"
-                + "".join(f" ({k} {100 * row[f'{k}_roofline_fraction']:.1f} %)" for k in ("pallas", "fused") if f"{k}_roofline_fraction" in row)) if "roofline_fraction" in row else (
+                + "".join(f" ({k} {100 * row[f'{k}_roofline_fraction']:.1f} %)" for k in ("pallas",) if f"{k}_roofline_fraction" in row)) if "roofline_fraction" in row else (
             f"{cost['flops']:.3g} FLOP, {cost['bytes']:.3g} B per step" if g("ours_cost_per_step") else "")
         cells = [f"{B:7d}"] + [fmt(g(f"{k}_steps_per_s")) + (f" {g(f'{k}_compile_s') or 0:9.1f}" if c else "") for _, k, c in columns]
         rat = lambda a, b: f"{a / b:9.2f}" if a and b else f"{'-':>9}"

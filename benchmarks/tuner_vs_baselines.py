@@ -12,11 +12,16 @@ Per training seed s (train.seed = s: other training draws, other search seeds, o
   exact sign; its result is the distribution mean; runs until W is spent;
 * random: elitist random search, a (1+16)-ES: 16 Gaussian steps (sigma 0.3, times 0.85 after a
   generation without improvement) around the incumbent, evaluated with it on the same draw;
+* ``--draws-per-candidate k`` scores each gradient-free candidate on k draws (the same k for the
+  whole generation) instead of one; with ``--methods cmaes random --budgets-from EARLIER.json`` the
+  budgets are an earlier run's gradient wall times, seed by seed;
 * every method's parameters at a third, two thirds and all of its wall time are evaluated on the
   same held-out draws (``--heldout`` rollouts of the whole motion, exact sign, float64; this
   evaluation is not counted in the wall time).
 
-Writes OUT (``{"seeds", "methods": {name: {"heldout", "wall_s", "compile_s", "curve"}}, "summary"}``)
+A rollout that diverges on a held-out draw costs DIVERGED_COST (1e3) in the mean; the curve also
+gives the median and the number diverged. Writes OUT (``{"seeds", "initial", "methods": {name:
+{"heldout", "wall_s", "compile_s", "curve", "theta"}}, "summary"}``)
 and OUT with .png (held-out cost against wall time, every method and seed).
 """
 from __future__ import annotations
@@ -40,6 +45,7 @@ import numpy as np  # noqa: E402
 
 from marse_jax.config import ConfigError, find_config, load_toml, validate_tuning  # noqa: E402
 from marse_jax.outputs import OutputError, check_file, write_file  # noqa: E402
+from tuning.loss import DIVERGED_COST  # noqa: E402
 from tuning.objective import make_objective  # noqa: E402
 from tuning.tune import Tuner  # noqa: E402
 
@@ -65,24 +71,24 @@ def run_gradient(cfg, obj):
     return snaps, wall, compile_s
 
 
-def _compile_population(obj, key):
+def _compile_population(obj, key, draws):
     t0 = time.perf_counter()
-    jax.block_until_ready(obj.population(jnp.stack([obj.theta0] * POP), key, 1))
+    jax.block_until_ready(obj.population(jnp.stack([obj.theta0] * POP), key, draws))
     return time.perf_counter() - t0
 
 
-def run_cmaes(cfg, obj, budget_s, seed):
+def run_cmaes(cfg, obj, budget_s, seed, draws=1):
     from cmaes import CMA
 
     root = jax.random.PRNGKey(cfg["train"]["seed"])  # the gradient run's stream of training keys (folds 0, 1, ...)
-    compile_s = _compile_population(obj, root)
+    compile_s = _compile_population(obj, root, draws)
     opt = CMA(mean=np.asarray(obj.theta0, np.float64), sigma=SIGMA, population_size=POP, seed=seed)
     snaps, wall, g = [], 0.0, 0
     marks = list(FRACTIONS)
     while marks:
         t0 = time.perf_counter()
         X = np.stack([opt.ask() for _ in range(POP)])
-        c = np.asarray(obj.population(jnp.asarray(X), jax.random.fold_in(root, g), 1))[:, 0]
+        c = np.asarray(obj.population(jnp.asarray(X), jax.random.fold_in(root, g), draws)).mean(axis=1)
         opt.tell(list(zip(X, np.where(np.isfinite(c), c, 1e3))))
         wall += time.perf_counter() - t0
         g += 1
@@ -92,9 +98,9 @@ def run_cmaes(cfg, obj, budget_s, seed):
     return snaps, wall, compile_s, g
 
 
-def run_random(cfg, obj, budget_s, seed):
+def run_random(cfg, obj, budget_s, seed, draws=1):
     root = jax.random.PRNGKey(cfg["train"]["seed"])
-    compile_s = _compile_population(obj, root)
+    compile_s = _compile_population(obj, root, draws)
     rng = np.random.default_rng(seed)
     best = np.asarray(obj.theta0, np.float64)
     sigma, snaps, wall, g = SIGMA, [], 0.0, 0
@@ -102,7 +108,7 @@ def run_random(cfg, obj, budget_s, seed):
     while marks:
         t0 = time.perf_counter()
         X = np.concatenate([best[None], best[None] + sigma * rng.standard_normal((POP - 1, best.size))])
-        c = np.asarray(obj.population(jnp.asarray(X), jax.random.fold_in(root, g), 1))[:, 0]
+        c = np.asarray(obj.population(jnp.asarray(X), jax.random.fold_in(root, g), draws)).mean(axis=1)
         c = np.where(np.isfinite(c), c, 1e3)
         i = int(np.argmin(c))
         if i == 0:
@@ -122,6 +128,11 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     ap.add_argument("--heldout", type=int, default=64, help="held-out rollouts per evaluation")
     ap.add_argument("--steps", type=int, help="override train.steps (the gradient run, hence every budget)")
+    ap.add_argument("--methods", nargs="+", default=["gradient", "cmaes", "random"], choices=["gradient", "cmaes", "random"])
+    ap.add_argument("--draws-per-candidate", type=int, default=1,
+                    help="training draws each gradient-free candidate is scored on (common to a generation; default 1)")
+    ap.add_argument("--budgets-from", metavar="JSON",
+                    help="without the gradient method: each seed's budget from this earlier output's gradient wall times")
     ap.add_argument("--out", default="results/tuning/vs_baselines.json")
     ap.add_argument("--force", action="store_true", help="replace OUT and its .png")
     args = ap.parse_args(argv)
@@ -131,6 +142,20 @@ def main(argv=None):
             raise OutputError(f"--out {args.out!r}: the file must end in .json")
         if args.heldout < 1 or any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
             raise ConfigError("--heldout must be >= 1 and --seeds distinct whole numbers >= 0")
+        if args.draws_per_candidate < 1:
+            raise ConfigError("--draws-per-candidate must be >= 1")
+        budgets = {}
+        if "gradient" not in args.methods:
+            if not args.budgets_from:
+                raise ConfigError("--methods without gradient needs --budgets-from (an earlier output with the gradient's wall times)")
+            try:
+                prev = json.load(open(args.budgets_from))
+                budgets = dict(zip(prev["seeds"], prev["methods"]["gradient"]["wall_s"]))
+            except (OSError, ValueError, KeyError) as exc:
+                raise ConfigError(f"--budgets-from {args.budgets_from!r}: not an output of this script ({exc})")
+            missing = [s for s in args.seeds if s not in budgets]
+            if missing:
+                raise ConfigError(f"--budgets-from {args.budgets_from!r} has no gradient run for seeds {missing}; give seeds it has")
         for p, arg in ((args.out, "--out"), (png, "--out (its .png)")):
             check_file(p, arg, args.force)
         base_cfg = load_toml(args.config)
@@ -141,7 +166,7 @@ def main(argv=None):
         print(f"tuner_vs_baselines: {exc}", file=sys.stderr)
         raise SystemExit(2)
 
-    methods = {m: {"heldout": [], "wall_s": [], "compile_s": [], "curve": []} for m in ("gradient", "cmaes", "random")}
+    methods = {m: {"heldout": [], "wall_s": [], "compile_s": [], "curve": []} for m in args.methods}
     initial = []
     for seed in args.seeds:
         cfg = validate_tuning({**base_cfg, "train": {**base_cfg.get("train", {}), "seed": seed,
@@ -149,30 +174,40 @@ def main(argv=None):
         obj = make_objective(cfg)
         initial.append(float(np.mean(np.asarray(obj.evaluate(obj.theta0, obj.heldout_key, args.heldout)))))
         runs = {}
-        runs["gradient"] = run_gradient(cfg, obj)
-        budget = runs["gradient"][1]
-        runs["cmaes"] = run_cmaes(cfg, obj, budget, seed)
-        runs["random"] = run_random(cfg, obj, budget, seed)
+        if "gradient" in args.methods:
+            runs["gradient"] = run_gradient(cfg, obj)
+        budget = runs["gradient"][1] if "gradient" in runs else budgets[seed]
+        if "cmaes" in args.methods:
+            runs["cmaes"] = run_cmaes(cfg, obj, budget, seed, args.draws_per_candidate)
+        if "random" in args.methods:
+            runs["random"] = run_random(cfg, obj, budget, seed, args.draws_per_candidate)
         line = [f"seed {seed}: budget {budget:.0f} s, initial {initial[-1]:.4f}"]
         for name, (snaps, wall, compile_s, *rest) in runs.items():
-            curve = [{"wall_s": w, "heldout": float(np.mean(np.asarray(obj.evaluate(jnp.asarray(th), obj.heldout_key, args.heldout))))}
-                     for w, th in snaps]
+            curve = []
+            for w, th in snaps:
+                costs = np.asarray(obj.evaluate(jnp.asarray(th), obj.heldout_key, args.heldout))
+                curve.append({"wall_s": w, "heldout": float(np.mean(costs)), "heldout_median": float(np.median(costs)),
+                              "diverged": int(np.sum(costs >= DIVERGED_COST))})
             r = methods[name]
             r["heldout"].append(curve[-1]["heldout"])
             r["wall_s"].append(wall)
             r["compile_s"].append(compile_s)
             r["curve"].append(curve)
+            r.setdefault("theta", []).append(np.asarray(snaps[-1][1]).tolist())
             if rest:
                 r.setdefault("generations", []).append(rest[0])
-            line.append(f"{name} {curve[-1]['heldout']:.4f}")
+            line.append(f"{name} {curve[-1]['heldout']:.4f}" + (f" ({curve[-1]['diverged']} diverged)" if curve[-1]["diverged"] else ""))
         print(",  ".join(line), flush=True)
-    g, c = np.array(methods["gradient"]["heldout"]), np.array(methods["cmaes"]["heldout"])
     summary = {name: {"median": float(np.median(r["heldout"])), "mean": float(np.mean(r["heldout"])),
-                      "worst": float(np.max(r["heldout"]))} for name, r in methods.items()}
+                      "worst": float(np.max(r["heldout"])), "seeds_with_a_diverged_draw": sum(c[-1]["diverged"] > 0 for c in r["curve"])}
+               for name, r in methods.items()}
     summary["initial"] = {"median": float(np.median(initial))}
-    summary["gradient_lower_than_cmaes"] = int(np.sum(g < c))
-    summary["median_reduction_vs_cmaes"] = float(1 - np.median(g) / np.median(c))
-    doc = {"config": args.config, "seeds": args.seeds, "heldout_rollouts": args.heldout, "population": POP, "sigma": SIGMA,
+    if "gradient" in methods and "cmaes" in methods:
+        g, c = np.array(methods["gradient"]["heldout"]), np.array(methods["cmaes"]["heldout"])
+        summary["gradient_lower_than_cmaes"] = int(np.sum(g < c))
+        summary["median_reduction_vs_cmaes"] = float(1 - np.median(g) / np.median(c))
+    doc = {"config": args.config, "seeds": args.seeds, "heldout_rollouts": args.heldout, "population": POP, "sigma": SIGMA, "draws_per_candidate": args.draws_per_candidate,
+           "budgets_from": args.budgets_from,
            "initial": initial, "methods": methods, "summary": summary,
            "machine": {"cpus": os.cpu_count(), "devices": jax.device_count(), "backend": jax.default_backend()}}
     write_file(png, _plot(methods), mode="wb")
@@ -189,7 +224,9 @@ def _plot(methods):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    for (name, r), color in zip(methods.items(), ("C0", "C1", "C2")):
+    colors = {"gradient": "C0", "cmaes": "C1", "random": "C2"}
+    for name, r in methods.items():
+        color = colors[name]
         for i, curve in enumerate(r["curve"]):
             ax.plot([0] + [p["wall_s"] for p in curve], [np.nan] + [p["heldout"] for p in curve], "o-", color=color,
                     alpha=0.5, ms=3, label=name if i == 0 else None)

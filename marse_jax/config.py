@@ -117,9 +117,9 @@ def validate_tuning(cfg: dict) -> dict:
         _fail("scenario.reference", f"unknown reference {s['reference']!r}", "use 'hand_to_mouth' or 'sine'")
     if s["mode"] not in ("sampled", "continuous"):
         _fail("scenario.mode", f"unknown mode {s['mode']!r}", "use 'sampled' or 'continuous'")
-    if s["backend"] not in ("auto", "native", "ffi", "pallas", "fused"):
-        _fail("scenario.backend", f"unknown backend {s['backend']!r}", "use 'auto', 'native', 'ffi', 'pallas' or 'fused'")
-    if s["backend"] in ("ffi", "pallas", "fused") and s["mode"] != "sampled":
+    if s["backend"] not in ("auto", "native", "ffi", "pallas"):
+        _fail("scenario.backend", f"unknown backend {s['backend']!r}", "use 'auto', 'native', 'ffi' or 'pallas'")
+    if s["backend"] in ("ffi", "pallas") and s["mode"] != "sampled":
         _fail("scenario.backend", f"'{s['backend']}' compiles the sampled-data loop's model", "use mode = 'sampled', or backend 'auto' / 'native'")
     if s["integrator"] not in ("rk4", "euler"):
         _fail("scenario.integrator", f"unknown integrator {s['integrator']!r}", "use 'rk4' or 'euler' (semi-implicit), the sampled mode's plant step")
@@ -127,13 +127,6 @@ def validate_tuning(cfg: dict) -> dict:
         _fail("scenario.integrator", f"{s['integrator']!r} steps the sampled mode's plant; the continuous mode has its own implicit step",
               "use mode = 'sampled', or integrator = 'rk4'")
     s["gl_block"] = _number("scenario.gl_block", s["gl_block"], lo=0, hi=4096, integer=True)
-    if s["backend"] == "fused":
-        from marse_jax.pallas_loop import FUSABLE  # the controllers the kernel runs
-
-        if s["controller"] not in FUSABLE or not s["gl_block"]:
-            _fail("scenario.backend", "'fused' (the whole control period as one GPU kernel, marse_jax.pallas_loop) runs the "
-                  f"controllers {sorted(FUSABLE)} with GL blocks; here controller = {s['controller']!r}, gl_block = {s['gl_block']}",
-                  "use one of them and gl_block = 2^k (e.g. 64), or backend = 'pallas'")
     s["unroll"] = _number("scenario.unroll", s["unroll"], lo=1, hi=64, integer=True)
     if s["dtype"] not in ("float64", "float32"):
         _fail("scenario.dtype", f"unknown dtype {s['dtype']!r}",

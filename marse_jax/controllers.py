@@ -97,7 +97,7 @@ class ControlOptions(NamedTuple):
     model_friction: bool = True  # (d) u_eq includes the nominal friction F (eq 10's X F term)
     gl_block: int = 0  # GL sums: 0 = one ring-buffer sum per step; b > 0 = in blocks of b steps (FFT far part)
     # the blocks' flush: "xla", "pallas" (its multiply-and-sum as one Pallas kernel: marse_jax.pallas_gl;
-    # b a power of 2 on a GPU), or "auto": "pallas" in rollouts with backend "pallas"/"fused" when b is one
+    # b a power of 2 on a GPU), or "auto": "pallas" in rollouts with backend "pallas" when b is one
     gl_flush: str = "auto"
 
     def validate(self) -> "ControlOptions":
@@ -122,7 +122,7 @@ class ControlOptions(NamedTuple):
         if self.gl_flush != "auto":
             return self
         b = self.gl_block
-        return self._replace(gl_flush="pallas" if backend in ("pallas", "fused") and b > 0 and b & (b - 1) == 0 else "xla")
+        return self._replace(gl_flush="pallas" if backend == "pallas" and b > 0 and b & (b - 1) == 0 else "xla")
 
 
 def switch(s, options: ControlOptions):

@@ -45,7 +45,7 @@ from .controllers import ControlOptions, Controller, Gains, LawContext, validate
 from .params import N_JOINTS, ArmParams
 
 MODES = ("continuous", "sampled")
-BACKENDS = ("native", "mjx", "ffi", "pallas", "fused")
+BACKENDS = ("native", "mjx", "ffi", "pallas")
 
 
 class Trajectory(NamedTuple):
@@ -204,13 +204,8 @@ def rollout(
     (:mod:`marse_jax.pallas_plant`: one launch per substep for the whole batch instead of ~150 XLA
     kernels); concrete parameters are compiled in, traced ones (parameter draws) are kernel operands.
     With GL blocks of 2^k samples the blocks' flush sums its spectra in a Pallas kernel too
-    (``ControlOptions.gl_flush``, :mod:`marse_jax.pallas_gl`; also for ``"fused"``).
+    (``ControlOptions.gl_flush``, :mod:`marse_jax.pallas_gl`).
     Off a GPU it runs in Pallas' interpreter (for tests only: slow).
-
-    ``backend="fused"`` (GPU; sampled mode; the fractional controllers with ``options.gl_block`` > 0):
-    the whole control period -- backlash, GL sums, law, inverse dynamics, saturation, update and the
-    plant substeps -- as one Pallas kernel per period (:mod:`marse_jax.pallas_loop`); only the GL
-    blocks' FFT flush stays in XLA. Gradients are the native loop's. Interpreter off a GPU.
 
     ``disturbance_scale`` (traced, default 1) multiplies ``cfg.disturbance_sigma``: a per-rollout
     disturbance level for Monte-Carlo draws."""
@@ -252,14 +247,10 @@ def gradient_windows(cfg: LoopConfig, options: ControlOptions, controller: Contr
 def _rollout(plant_params, nominal, controller, gains, reference, duration, key, cfg, options, q0, qd0, backend,
              mjx_model, disturbance_scale) -> Trajectory:
     cfg.validate()
-    if backend not in ("pallas", "fused"):  # a draws.Drawn reaches the Pallas kernels as such (its family compiled in), else as its ArmParams
+    if backend != "pallas":  # a draws.Drawn reaches the Pallas kernels as such (its family compiled in), else as its ArmParams
         plant_params = draws.params_of(plant_params)
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; use one of {BACKENDS}")
-    if backend == "fused":
-        from .pallas_loop import check
-
-        check(controller, cfg, options, mjx_model)
     if backend in ("ffi", "pallas") and cfg.mode != "sampled":
         raise ValueError(f"backend={backend!r} steps the plant of the sampled-data loop; the continuous mode's implicit "
                          "step needs M and the bias forces: use backend='native' there")
@@ -447,8 +438,8 @@ def _parallel_windows(machinery, diff, carry, head, nw, W, Bk, pick=None):
     and scales their sum by nw / m (LoopConfig.window_sample)."""
     nb = W // Bk
     # the step indices, made where they are used: an array made here would be a value of the
-    # enclosing trace closed over by the rules below, which JAX may trace again later (under the
-    # fused kernel's custom_vjp it then escapes its trace: UnexpectedTracerError)
+    # enclosing trace closed over by the rules below, which JAX may trace again later (under a
+    # kernel's custom_vjp it then escapes its trace: UnexpectedTracerError)
     steps = lambda: head + jnp.arange(nw * W).reshape(nw, nb, Bk)
     inexact = lambda x: jnp.issubdtype(jnp.result_type(x), jnp.inexact)
     from jax.custom_derivatives import SymbolicZero
@@ -597,20 +588,14 @@ def _sampled_step(plant_params, nominal, controller, gains, reference, noise, cf
     tk = k.astype(dt) * T
     r, rd, rdd = reference(tk)
     E = _disturbance(noise, k, cfg, dt, dscale)
-    if backend == "fused":
-        from .pallas_loop import control_period as period
-    else:
-        period = _control_period
-    q1, v1, y, st1, u, s_k = period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model, backend)
+    q1, v1, y, st1, u, s_k = _control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model, backend)
     return (q1, v1, y, s, st1), (tk, q, v, r, r - q, u, s_k)
 
 
 def _control_period(plant_params, nominal, controller, gains, st, q, v, y, r, rd, rdd, E, cfg, options, mjx_model=None, backend="native"):
     """One control period of the sampled-data loop: the encoder reading behind the backlash, the law
     at the measured error, saturation, the controller's update, and ``cfg.substeps`` plant steps with
-    the torque held. Returns (q', qd', the encoder reading, the controller state, u, s). One Pallas
-    kernel does all of it for ``backend="fused"`` (:func:`marse_jax.pallas_loop.control_period`,
-    whose reverse mode is this function's)."""
+    the torque held. Returns (q', qd', the encoder reading, the controller state, u, s)."""
     T = cfg.h
     y = plant.backlash(y, q, plant_params.backlash)  # the encoder reading
     ctx = _context(nominal, y, v, r, rd, rdd, cfg.friction_smooth)

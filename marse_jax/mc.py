@@ -64,7 +64,7 @@ def sample_draws(seed: int, index, ranges: dict, dtype):
 
 
 def _plants(robot, draws: Draws, nominal_mass, backend="native"):
-    """The draws' plants and nominal models (stacked). For ``backend="pallas"`` and ``"fused"`` as
+    """The draws' plants and nominal models (stacked). For ``backend="pallas"`` as
     :class:`marse_jax.draws.Drawn` of two affine families -- the plant in (body mass, friction
     scale), the model in its mass error -- so that the kernels compile the families in and take
     z per arm (3 / 24 s to compile the step / its adjoint on an H100 instead of 22 / 166 s for the
@@ -76,7 +76,7 @@ def _plants(robot, draws: Draws, nominal_mass, backend="native"):
 
     make_plant = lambda b, f: P.scale_params(P.add_human_arm(robot, b), 1.0, f)
     make_model = lambda e: P.scale_params(P.add_human_arm(robot, nominal_mass), 1.0 + e, 1.0)
-    if backend in ("pallas", "fused"):
+    if backend == "pallas":
         from .draws import Family
 
         fp = Family(lambda z: make_plant(z[0], z[1]), 2, scale=(nominal_mass, 1.0))
@@ -297,10 +297,9 @@ def _parse(argv):
     ap.add_argument("--seeds", type=int, default=256, help="number of draws")
     ap.add_argument("--duration", type=float, default=2.0, help="s per rollout")
     ap.add_argument("--mode", default="sampled", choices=["sampled", "continuous"])
-    ap.add_argument("--backend", default="native", choices=["native", "mjx", "ffi", "pallas", "fused"],
+    ap.add_argument("--backend", default="native", choices=["native", "mjx", "ffi", "pallas"],
                     help="plant dynamics: native (our jnp code), mjx (MuJoCo MJX), ffi (our model in C++, CPU, sampled mode), "
-                         "pallas (our model as single Pallas kernels, GPU, sampled mode), fused (the whole control period as one "
-                         "Pallas kernel: GPU, sampled mode, fractional controllers, --gl-block > 0)")
+                         "pallas (our model as single Pallas kernels, GPU, sampled mode)")
     ap.add_argument("--reference", default="hand_to_mouth", choices=["hand_to_mouth", "sine"])
     ap.add_argument("--control-rate", type=float, default=1000.0)
     ap.add_argument("--substeps", type=int, default=2)
@@ -343,9 +342,7 @@ def _check(args):
         bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
     if args.gl_block < 0:
         bad("gl-block", f"{args.gl_block}", "give 0 (per-step GL sums) or a block of >= 1 steps")
-    if args.backend == "fused" and args.gl_block < 1:
-        bad("gl-block", f"{args.gl_block} with --backend fused", "the fused kernel reads the GL sums in blocks: give --gl-block >= 1 (e.g. 64)")
-    if args.backend in ("ffi", "pallas", "fused") and args.mode != "sampled":
+    if args.backend in ("ffi", "pallas") and args.mode != "sampled":
         bad("backend", f"{args.backend} steps the sampled-data loop's plant", "use --mode sampled, or --backend native for the continuous mode")
     if not (args.nominal_mass > 0 and math.isfinite(args.nominal_mass)):
         bad("nominal-mass", f"{args.nominal_mass}", "give the controller model's body mass in kg, > 0")
@@ -413,14 +410,6 @@ def main(argv=None):
                   duration=args.duration,
                   cfg=LoopConfig(mode=args.mode, h=1.0 / args.control_rate, substeps=args.substeps, disturbance_sigma=1.0),
                   options=ControlOptions(memory_s=args.memory, gl_block=args.gl_block), robot=robot, nominal_mass=args.nominal_mass, backend=args.backend)
-    if args.backend == "fused":
-        from .pallas_loop import check
-
-        try:
-            check(setup.controller, setup.cfg, setup.options)
-        except ValueError as exc:
-            print(f"marse-mc: --backend fused: {exc}", file=sys.stderr)
-            raise SystemExit(2)
     ranges = {"body_mass": args.body_mass, "friction_scale": args.friction_scale, "sigma": args.sigma, "model_error": args.model_error}
     if not args.quiet:
         print(f"marse-mc: {setup.controller.name} ({args.gains}), {args.seeds} draws x {args.duration:g} s, {args.mode} mode, "

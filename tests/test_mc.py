@@ -40,9 +40,8 @@ def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     # The compiled plant (backend ffi, its custom call partitioned over the 4 devices by XLA) gives
     # the same per-draw results (measured 9e-14 apart: 0.1 s is too short for the exact sign(s) to
     # flip on the plants' rounding-level differences, which it does over longer runs).
-    # The Pallas plant (its kernels in the interpreter here; the draws' parameters are kernel operands) likewise,
-    # and the fused control period (one kernel per period; plant and nominal model drawn: both operands).
-    for backend in ("ffi", "pallas", "fused"):
+    # The Pallas plant (its kernels in the interpreter here; the draws' parameters are kernel operands) likewise.
+    for backend in ("ffi", "pallas"):
         _, df = _run(tmp_path / backend, 4, 1, ["--backend", backend])
         for k in ("rmse", "peak_torque", "max_abs_error"):
             np.testing.assert_allclose(df[k], d1[k], rtol=1e-9, atol=1e-12, err_msg=backend)
@@ -59,8 +58,7 @@ def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     (["--gl-block", "-1"], "--gl-block"),
     (["--backend", "ffi", "--mode", "continuous"], "--backend"),
     (["--backend", "pallas", "--mode", "continuous"], "--backend"),
-    (["--backend", "fused", "--gl-block", "0"], "--gl-block"),
-    (["--backend", "fused", "--controller", "PID"], "--backend fused"),
+    (["--backend", "fused"], "--backend"),
     (["--gains", "/nonexistent.toml"], "does not exist"),
     (["--nominal-mass", "-5"], "--nominal-mass"),
     (["--control-rate", "0"], "--control-rate"),

@@ -206,11 +206,9 @@ def test_kernels_lower_for_a_gpu(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", ["pallas", "fused"])
-def test_closed_loop_gradient_equals_native(backend):
-    """The gradient of a tracking cost through a batch of closed loops with the Pallas plant, or with
-    the fused control period (marse_jax.pallas_loop) -- the backward pass of both is the XLA one --
-    equals the native one (~45 s each to compile: marked slow)."""
+def test_closed_loop_gradient_equals_native(backend="pallas"):
+    """The gradient of a tracking cost through a batch of closed loops with the Pallas plant equals
+    the native one (~45 s to compile: marked slow)."""
     p = _params()
     ctrl, ref = mj.get_controller("NCFPIDSMC"), hand_to_mouth()
     cfg = mj.LoopConfig(mode="sampled", disturbance_sigma=0.5, friction_smooth=0.01, integrator="euler", substeps=1)

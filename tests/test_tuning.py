@@ -320,19 +320,17 @@ def test_loss_gradient_on_the_pallas_kernels_equals_native():
 
 
 
-@pytest.mark.slow  # ~2 min in Pallas' interpreter (the fused kernel); the kernel's vmap rule under nested vmaps is in the default suite
-def test_fused_loss_gradient_with_parallel_windows_and_an_annealed_phi_equals_native():
-    """configs/gpu.toml's step with backend "fused" (one kernel per control period, its reverse mode
-    the Pallas plant's XLA period): parallel gradient windows over the drawn batch, phi an argument
-    of the compiled step as marse-tune anneals it. Loss and gradient equal the XLA loop's with the
-    windows in sequence. (Two faults this caught: the kernel compiled phi in, and the windows' rules
-    closed over traced values that then escaped their trace.)"""
+@pytest.mark.slow  # ~1 min in Pallas' interpreter
+def test_pallas_loss_gradient_with_parallel_windows_and_an_annealed_phi_equals_native():
+    """configs/gpu.toml's step (the Pallas kernels): parallel gradient windows over the drawn batch,
+    phi an argument of the compiled step as marse-tune anneals it. Loss and gradient equal the XLA
+    loop's with the windows in sequence."""
     over = {"scenario": {"duration": 0.064, "substeps": 1, "integrator": "euler", "gl_block": 8},
             "train": {"seeds": 2, "grad_window_s": 0.032, "checkpoint_every": 16}}
     _, table = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))
     base = mj.make_gains(**table)
     out = []
-    for be, par in (("native", False), ("fused", True)):
+    for be, par in (("native", False), ("pallas", True)):
         cfg = C.validate_tuning({"scenario": {**over["scenario"], "backend": be}, "train": {**over["train"], "parallel_windows": par}})
         sc = L.make_scenario(cfg)
         sc = sc._replace(loop=sc.loop._replace(friction_smooth=0.05), q0=jnp.zeros(7))
@@ -352,21 +350,18 @@ def test_fused_loss_gradient_with_parallel_windows_and_an_annealed_phi_equals_na
 
 
 @pytest.mark.slow  # ~2 min in Pallas' interpreter
-def test_cli_runs_the_gpu_config_with_the_fused_kernel(tmp_path):
-    """marse-tune on configs/gpu.toml's settings with scenario.backend = "fused", shortened: it runs
-    and writes finite gains. (Before the parallel windows' rules stopped closing over traced
-    values, this died at step 0 with UnexpectedTracerError: the step index table, then phi,
-    escaped their trace; the equality test above did not show it.)"""
+def test_cli_runs_the_gpu_config(tmp_path):
+    """marse-tune on configs/gpu.toml's settings (the Pallas kernels), shortened: it runs and writes
+    finite gains."""
     import tomllib
 
     text = open(os.path.join(ROOT, "configs", "gpu.toml")).read()
     assert '\nbackend = "pallas"' in text
-    cfg = tmp_path / "gpu_fused.toml"
-    cfg.write_text(text.replace('\nbackend = "pallas"', '\nbackend = "fused"')
-                   .replace('init = "configs/tune_init.toml"', f'init = "{os.path.join(ROOT, "configs", "tune_init.toml")}"'))
+    cfg = tmp_path / "gpu.toml"
+    cfg.write_text(text.replace('init = "configs/tune_init.toml"', f'init = "{os.path.join(ROOT, "configs", "tune_init.toml")}"'))
     out = tmp_path / "g.toml"
     T.main(["--config", str(cfg), "--out", str(out), "--steps", "2", "--seeds", "2", "--duration", "0.256",
-            "--grad-window", "0.128", "--no-report",])
+            "--grad-window", "0.128", "--no-report"])
     gains = tomllib.loads(out.read_text())["gains"]
     assert all(np.all(np.isfinite(np.asarray(v, float))) for v in gains.values())
 

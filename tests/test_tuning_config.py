@@ -56,8 +56,7 @@ def test_bad_gain_file_is_refused_and_nothing_written(tmp_path, capsys, gains_te
         ("[scenario]\nbody_mass = [110.0, 50.0]\n", "scenario.body_mass"),
         ("[scenario]\nbackend = \"cuda\"\n", "scenario.backend"),
         ("[scenario]\nbackend = \"pallas\"\nmode = \"continuous\"\n", "scenario.backend"),
-        ("[scenario]\nbackend = \"fused\"\nmode = \"sampled\"\n", "scenario.backend"),  # no GL blocks
-        ("[scenario]\nbackend = \"fused\"\nmode = \"sampled\"\ngl_block = 64\ncontroller = \"PID\"\n", "scenario.backend"),
+        ("[scenario]\nbackend = \"fused\"\n", "scenario.backend"),
         ("[scenario]\nintegrator = \"midpoint\"\n", "scenario.integrator"),
         ("[scenario]\nintegrator = \"euler\"\nmode = \"continuous\"\n", "scenario.integrator"),
         ("[scenario]\ngl_block = -1\n", "scenario.gl_block"),

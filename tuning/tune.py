@@ -112,6 +112,7 @@ class Tuner:
         self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), optax.scale_by_adam(), optax.scale_by_schedule(schedule), optax.scale(-1.0))
         self.key = jax.random.PRNGKey(t["seed"])
         value_and_grad = jax.value_and_grad(objective.loss_and_aux, has_aux=True)
+        self._vg = jax.jit(value_and_grad)  # the gradient alone (benchmarks time it apart from the step)
         from jax.sharding import NamedSharding, PartitionSpec
 
         from marse_jax.sharding import batch_mesh
