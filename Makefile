@@ -34,9 +34,11 @@ tune10: $(VENV)/.installed
 	$(VENV)/bin/marse-tune --grad-window 0 --out results/tune10/whole.toml --force
 	$(VENV)/bin/marse-tune --friction-smooth 0.01 --out results/tune10/window1_smooth.toml --force
 
-# Gradient tuning against CMA-ES and random search at equal wall-clock, 10 training seeds (~45 min on 2 cores)
+# Gradient tuning against CMA-ES and random search at equal wall-clock, 10 training seeds, the
+# gradient-free methods scoring each candidate on 1 draw and on 8 (~55 min on 2 cores; docs/tuning.md)
 vs-baselines: $(VENV)/.installed
 	$(PY) benchmarks/tuner_vs_baselines.py --force
+	$(PY) benchmarks/tuner_vs_baselines.py --methods cmaes random --draws-per-candidate 8 --into results/tuning/vs_baselines.json
 
 paper: $(VENV)/.installed
 	$(VENV)/bin/marse-reproduce --out results/paper --force

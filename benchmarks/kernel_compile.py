@@ -14,7 +14,7 @@ draws.Family's draw (what tuning hands over: the family compiled in, two scalars
 "traced" -- all 22 rows per arm. Each line is
 printed as soon as it is compiled, cheapest cases first, so a run stopped at its time limit still
 says which case it was in. configs/gpu.toml's value_and_grad did not compile within 300 s on an
-H100 (benchmarks/gpu12.sh): this says which kernel and form the time goes to (H100,
+H100: this says which kernel and form the time goes to (H100,
 results/bench/kernel_compile_h100.json: the kinematic form's step adjoint 166 s in float64, the
 drawn form's 24 s). ``--jobs N``:
 every case in its own process, N at a time (a kernel's Triton/ptxas compile is one thread; on a

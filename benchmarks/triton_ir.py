@@ -6,7 +6,7 @@ only a GPU can measure (``benchmarks/grad.py --compile-only`` there).
     python benchmarks/triton_ir.py [--config configs/gpu.toml] [--duration 1] [--json FILE]
 
 On an H100, configs/gpu.toml's value_and_grad with a 570 kB plant-step adjoint did not finish
-compiling in 300 s (benchmarks/gpu10.sh); see pallas_plant's module docstring.
+compiling in 300 s; see pallas_plant's module docstring.
 """
 from __future__ import annotations
 

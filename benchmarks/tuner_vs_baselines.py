@@ -13,8 +13,9 @@ Per training seed s (train.seed = s: other training draws, other search seeds, o
 * random: elitist random search, a (1+16)-ES: 16 Gaussian steps (sigma 0.3, times 0.85 after a
   generation without improvement) around the incumbent, evaluated with it on the same draw;
 * ``--draws-per-candidate k`` scores each gradient-free candidate on k draws (the same k for the
-  whole generation) instead of one; with ``--methods cmaes random --budgets-from EARLIER.json`` the
-  budgets are an earlier run's gradient wall times, seed by seed;
+  whole generation) instead of one (its results named ``cmaes_8draws`` and the like); ``--methods
+  cmaes random --into EARLIER.json`` takes the budgets from an earlier output's gradient wall times,
+  seed by seed, and writes these methods' results into it;
 * every method's parameters at a third, two thirds and all of its wall time are evaluated on the
   same held-out draws (``--heldout`` rollouts of the whole motion, exact sign, float64; this
   evaluation is not counted in the wall time).
@@ -93,7 +94,7 @@ def run_cmaes(cfg, obj, budget_s, seed, draws=1):
         wall += time.perf_counter() - t0
         g += 1
         while marks and wall >= marks[0] * budget_s:
-            snaps.append((wall, np.asarray(opt.mean)))
+            snaps.append((wall, np.array(opt.mean)))  # a copy: CMA updates its mean in place
             marks.pop(0)
     return snaps, wall, compile_s, g
 
@@ -131,8 +132,9 @@ def main(argv=None):
     ap.add_argument("--methods", nargs="+", default=["gradient", "cmaes", "random"], choices=["gradient", "cmaes", "random"])
     ap.add_argument("--draws-per-candidate", type=int, default=1,
                     help="training draws each gradient-free candidate is scored on (common to a generation; default 1)")
-    ap.add_argument("--budgets-from", metavar="JSON",
-                    help="without the gradient method: each seed's budget from this earlier output's gradient wall times")
+    ap.add_argument("--into", metavar="JSON",
+                    help="without the gradient method: each seed's budget from this earlier output's gradient wall times, "
+                         "and these methods' results written into it (its other methods kept)")
     ap.add_argument("--out", default="results/tuning/vs_baselines.json")
     ap.add_argument("--force", action="store_true", help="replace OUT and its .png")
     args = ap.parse_args(argv)
@@ -144,18 +146,20 @@ def main(argv=None):
             raise ConfigError("--heldout must be >= 1 and --seeds distinct whole numbers >= 0")
         if args.draws_per_candidate < 1:
             raise ConfigError("--draws-per-candidate must be >= 1")
-        budgets = {}
-        if "gradient" not in args.methods:
-            if not args.budgets_from:
-                raise ConfigError("--methods without gradient needs --budgets-from (an earlier output with the gradient's wall times)")
+        budgets, prev = {}, None
+        if ("gradient" in args.methods) == bool(args.into):
+            raise ConfigError("give the gradient method (a new output), or --into an earlier output without it")
+        if args.into:
             try:
-                prev = json.load(open(args.budgets_from))
+                prev = json.load(open(args.into))
                 budgets = dict(zip(prev["seeds"], prev["methods"]["gradient"]["wall_s"]))
             except (OSError, ValueError, KeyError) as exc:
-                raise ConfigError(f"--budgets-from {args.budgets_from!r}: not an output of this script ({exc})")
-            missing = [s for s in args.seeds if s not in budgets]
-            if missing:
-                raise ConfigError(f"--budgets-from {args.budgets_from!r} has no gradient run for seeds {missing}; give seeds it has")
+                raise ConfigError(f"--into {args.into!r}: not an output of this script ({exc})")
+            if sorted(args.seeds) != sorted(prev["seeds"]) or args.heldout != prev["heldout_rollouts"] or args.config != prev["config"]:
+                raise ConfigError(f"--into {args.into!r} holds seeds {prev['seeds']}, {prev['heldout_rollouts']} held-out rollouts and "
+                                  f"{prev['config']}; give the same --seeds, --heldout and --config")
+            args.out, args.force = args.into, True
+            png = args.out[: -len(".json")] + ".png"
         for p, arg in ((args.out, "--out"), (png, "--out (its .png)")):
             check_file(p, arg, args.force)
         base_cfg = load_toml(args.config)
@@ -166,7 +170,9 @@ def main(argv=None):
         print(f"tuner_vs_baselines: {exc}", file=sys.stderr)
         raise SystemExit(2)
 
-    methods = {m: {"heldout": [], "wall_s": [], "compile_s": [], "curve": []} for m in args.methods}
+    key = lambda m: m if m == "gradient" or args.draws_per_candidate == 1 else f"{m}_{args.draws_per_candidate}draws"
+    methods = {key(m): {"heldout": [], "wall_s": [], "compile_s": [], "curve": [], "draws_per_candidate": 1 if m == "gradient" else args.draws_per_candidate}
+               for m in args.methods}
     initial = []
     for seed in args.seeds:
         cfg = validate_tuning({**base_cfg, "train": {**base_cfg.get("train", {}), "seed": seed,
@@ -188,7 +194,7 @@ def main(argv=None):
                 costs = np.asarray(obj.evaluate(jnp.asarray(th), obj.heldout_key, args.heldout))
                 curve.append({"wall_s": w, "heldout": float(np.mean(costs)), "heldout_median": float(np.median(costs)),
                               "diverged": int(np.sum(costs >= DIVERGED_COST))})
-            r = methods[name]
+            r = methods[key(name)]
             r["heldout"].append(curve[-1]["heldout"])
             r["wall_s"].append(wall)
             r["compile_s"].append(compile_s)
@@ -196,18 +202,22 @@ def main(argv=None):
             r.setdefault("theta", []).append(np.asarray(snaps[-1][1]).tolist())
             if rest:
                 r.setdefault("generations", []).append(rest[0])
-            line.append(f"{name} {curve[-1]['heldout']:.4f}" + (f" ({curve[-1]['diverged']} diverged)" if curve[-1]["diverged"] else ""))
+            line.append(f"{key(name)} {curve[-1]['heldout']:.4f}" + (f" ({curve[-1]['diverged']} diverged)" if curve[-1]["diverged"] else ""))
         print(",  ".join(line), flush=True)
+    if prev is not None:
+        methods = {**prev["methods"], **methods}
     summary = {name: {"median": float(np.median(r["heldout"])), "mean": float(np.mean(r["heldout"])),
                       "worst": float(np.max(r["heldout"])), "seeds_with_a_diverged_draw": sum(c[-1]["diverged"] > 0 for c in r["curve"])}
                for name, r in methods.items()}
     summary["initial"] = {"median": float(np.median(initial))}
+    for name, r in methods.items():  # the seeds on which a method's gains track every held-out draw, and its median there
+        ok = [h for h, c in zip(r["heldout"], r["curve"]) if c[-1]["diverged"] == 0]
+        summary[name]["median_where_none_diverged"] = float(np.median(ok)) if ok else None
     if "gradient" in methods and "cmaes" in methods:
         g, c = np.array(methods["gradient"]["heldout"]), np.array(methods["cmaes"]["heldout"])
         summary["gradient_lower_than_cmaes"] = int(np.sum(g < c))
         summary["median_reduction_vs_cmaes"] = float(1 - np.median(g) / np.median(c))
-    doc = {"config": args.config, "seeds": args.seeds, "heldout_rollouts": args.heldout, "population": POP, "sigma": SIGMA, "draws_per_candidate": args.draws_per_candidate,
-           "budgets_from": args.budgets_from,
+    doc = {"config": args.config, "seeds": args.seeds, "heldout_rollouts": args.heldout, "population": POP, "sigma": SIGMA,
            "initial": initial, "methods": methods, "summary": summary,
            "machine": {"cpus": os.cpu_count(), "devices": jax.device_count(), "backend": jax.default_backend()}}
     write_file(png, _plot(methods), mode="wb")
@@ -224,9 +234,7 @@ def _plot(methods):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    colors = {"gradient": "C0", "cmaes": "C1", "random": "C2"}
-    for name, r in methods.items():
-        color = colors[name]
+    for (name, r), color in zip(methods.items(), ("C0", "C1", "C2", "C3", "C4", "C5")):
         for i, curve in enumerate(r["curve"]):
             ax.plot([0] + [p["wall_s"] for p in curve], [np.nan] + [p["heldout"] for p in curve], "o-", color=color,
                     alpha=0.5, ms=3, label=name if i == 0 else None)
