@@ -49,21 +49,21 @@ def find_config(path: str, beside: str | None = None) -> str:
     return path
 
 
-DEFAULTS = {
+DEFAULTS = {  # configs/default.toml's values (tested): a key a config leaves out has the default scenario's value
     "scenario": {
-        "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 1.0, "mode": "sampled",
-        "control_rate": 1000.0, "substeps": 2, "disturbance_sigma": 0.5, "memory_s": 0.25,
+        "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 10.0, "mode": "sampled",
+        "control_rate": 1000.0, "substeps": 1, "disturbance_sigma": 0.5, "memory_s": 0.25,
         "nominal_body_mass": 75.0, "body_mass": [50.0, 110.0], "friction_scale": [0.5, 1.5],
-        "backend": "auto", "integrator": "rk4", "gl_block": 0, "unroll": 1, "dtype": "float64",
+        "backend": "auto", "integrator": "euler", "gl_block": 64, "unroll": 4, "dtype": "float64",
     },
     "loss": {
         "ise_weight": 1.0, "effort_weight": 1e-4, "chattering_weight": 1e-4, "workspace_weight": 100.0,
         "risk_fraction": 0.0,
     },
     "train": {
-        "init": "configs/tune_init.toml", "steps": 40, "seeds": 4, "eval_seeds": 16, "learning_rate": 0.05,
+        "init": "configs/tune_init.toml", "steps": 30, "seeds": 8, "eval_seeds": 64, "learning_rate": 0.05,
         "clip_norm": 1.0, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
-        "tune": list(GAIN_KEYS), "checkpoint_every": 0, "seed": 0, "grad_window_s": 0.0,
+        "tune": list(GAIN_KEYS), "checkpoint_every": 128, "seed": 0, "grad_window_s": 1.0,
         "parallel_windows": False, "friction_smooth": 0.0, "window_sample": 0,
     },
 }

@@ -271,7 +271,7 @@ def _mass_matrix_entries_crba(links):
     Meant for the Pallas kernels (``pallas_plant.MASS_MATRIX = _mass_matrix_entries_crba``), where
     each thread runs the scalar code once: configs/gpu.toml's plant-step kernel 78 -> 72 kB of Triton
     IR, its adjoint 134 -> 128 kB (benchmarks/triton_ir.py); they keep the Newton-Euler columns until
-    a GPU has timed the two (benchmarks/gpu23.sh). Not for the XLA form:
+    a GPU has timed the two (`bash benchmarks/gpu.sh mass-matrix`). Not for the XLA form:
     its jaxpr has 2 543 equations against the Newton-Euler columns' 4 341, but XLA:CPU's fusion
     duplicates the shared subexpressions into each of the 28 entries, so the compiled programs are
     no smaller (vmapped M: 6 473 against 5 504 multiplies, and 1.3-1.6x slower to run; a 100-step

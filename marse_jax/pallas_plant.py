@@ -58,7 +58,7 @@ ROWS = 8  # joints padded to a power of two (Triton block shapes)
 # The kernels' mass matrix, read at trace time: Newton-Euler columns (dynamics._mass_matrix_entries), the
 # form every GPU timing used. dynamics._mass_matrix_entries_crba (composite rigid body) has fewer operations
 # per thread -- configs/gpu.toml's plant-step kernel 72 kB of Triton IR against 78, its adjoint 128 against
-# 134 -- and is not yet timed on a GPU: benchmarks/gpu23.sh times both.
+# 134 -- and is not yet timed on a GPU: `bash benchmarks/gpu.sh mass-matrix` times both.
 MASS_MATRIX = D._mass_matrix_entries
 BLOCK = 128  # arms per program
 

@@ -77,6 +77,10 @@ def test_bad_tuning_config_names_the_key(cfg_text, key):
         C.validate_tuning(C.tomllib.loads(cfg_text))
 
 
+def test_a_key_left_out_has_the_default_scenarios_value():
+    assert C.validate_tuning(C.load_toml(os.path.join(ROOT, "configs", "default.toml"))) == C.validate_tuning({})
+
+
 def test_shipped_configs_are_valid():
     for name in ("default.toml", "gpu.toml"):
         C.validate_tuning(C.load_toml(os.path.join(ROOT, "configs", name)))
@@ -100,13 +104,13 @@ def test_scenario_keys_reach_the_rollout():
     report's continuous-mode evaluation keeps its own implicit step)."""
     from tuning import loss as L
 
-    cfg = C.validate_tuning({"scenario": {"integrator": "euler", "gl_block": 64, "unroll": 4}})
+    cfg = C.validate_tuning({"scenario": {"integrator": "rk4", "gl_block": 16, "unroll": 2}})
     sc = L.make_scenario(cfg)
-    assert (sc.loop.integrator, sc.loop.unroll, sc.options.gl_block) == ("euler", 4, 64)
-    sc = L.make_scenario(cfg, mode="continuous")
+    assert (sc.loop.integrator, sc.loop.unroll, sc.options.gl_block) == ("rk4", 2, 16)
+    sc = L.make_scenario(C.validate_tuning({}), mode="continuous")
     assert (sc.loop.mode, sc.loop.integrator, sc.options.gl_block) == ("continuous", "rk4", 64)
     sc = L.make_scenario(C.validate_tuning({}))
-    assert (sc.loop.integrator, sc.loop.unroll, sc.options.gl_block) == ("rk4", 1, 0)
+    assert (sc.loop.integrator, sc.loop.unroll, sc.options.gl_block) == ("euler", 4, 64)
     assert sc.robot.mass.dtype == sc.nominal.mass.dtype == "float64"
     cfg = C.validate_tuning({"scenario": {"dtype": "float32"}})
     sc = L.make_scenario(cfg)
@@ -114,7 +118,8 @@ def test_scenario_keys_reach_the_rollout():
     assert L.draw(jax.random.PRNGKey(0), 2, sc)[0].mass.dtype == "float32"
     assert L.make_scenario(cfg, mode="continuous", dtype="float64").robot.mass.dtype == "float64"  # the held-out evaluation
     assert L.make_scenario(C.validate_tuning({"train": {"grad_window_s": 0.5}})).loop.grad_window == 500  # steps at 1 kHz
-    assert L.make_scenario(C.validate_tuning({})).loop.grad_window == 0
+    assert L.make_scenario(C.validate_tuning({})).loop.grad_window == 1000
+    assert L.make_scenario(C.validate_tuning({"train": {"grad_window_s": 0}})).loop.grad_window == 0
     assert L.make_scenario(C.validate_tuning({"train": {"parallel_windows": True}})).loop.parallel_windows
     assert not L.make_scenario(C.validate_tuning({})).loop.parallel_windows
 
