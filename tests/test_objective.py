@@ -27,10 +27,11 @@ def test_evaluate_is_the_cost_definition_on_logged_trajectories():
     plants, keys, _ = L.draw(obj.heldout_key, 3, sc)
     gains = mj.make_gains(**{k: np.asarray(v, np.float64) for k, v in obj.gains(theta).items()})
     w_ise, w_u, w_tv, w_ws = (cfg["loss"][k] for k in ("ise_weight", "effort_weight", "chattering_weight", "workspace_weight"))
+    run = jax.jit(lambda p, k: mj.rollout(p, sc.nominal, sc.controller, gains, sc.reference, sc.duration, k, cfg=sc.loop,
+                                          options=sc.options._replace(sign="exact"), q0=sc.reference(jnp.asarray(0.0))[0], backend="native"))
     for i in range(3):
         p = jax.tree.map(lambda x: x[i], plants)
-        tr = mj.rollout(p.params, sc.nominal, sc.controller, gains, sc.reference, sc.duration, keys[i], cfg=sc.loop,
-                        options=sc.options._replace(sign="exact"), q0=sc.reference(jnp.asarray(0.0))[0], backend="native")
+        tr = run(p.params, keys[i])  # compiled once, run per draw
         e, u, q = (np.asarray(x) for x in (tr.e, tr.u, tr.q))
         qmax, qmin = np.asarray(p.params.q_max), np.asarray(p.params.q_min)
         want = (w_ise * np.mean(np.sum(e**2, 1)) + w_u * np.mean(np.sum(u**2, 1))

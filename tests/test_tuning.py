@@ -370,7 +370,7 @@ def test_float32_costs_equal_float64_to_rounding():
     """scenario.dtype = "float32" (the GPU config's speed option) against the float64 reference on
     the same plant draws and disturbance: each rollout's cost over 0.3 s, exact sign, started on
     the reference's first pose."""
-    cfgs = [C.validate_tuning({"scenario": {"duration": 0.3, "integrator": "euler", "substeps": 1, "gl_block": 64,
+    cfgs = [C.validate_tuning({"scenario": {"duration": 0.3, "integrator": "euler", "substeps": 1, "gl_block": 64, "unroll": 1,
                                             "backend": "native", "dtype": dt}}) for dt in ("float64", "float32")]
     _, table = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))
     costs = []
