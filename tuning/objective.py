@@ -22,6 +22,7 @@ import numpy as np
 import marse_jax as mj
 from marse_jax import config as C
 from marse_jax.controllers import GAIN_KEYS
+from marse_jax.sharding import vmap_sharded
 from tuning import loss as L
 
 HELDOUT_FOLD = 10**6  # held-out keys: fold_in(PRNGKey(train.seed), HELDOUT_FOLD); training steps use folds 0 .. steps - 1
@@ -88,8 +89,6 @@ def make_objective(config, init: dict | None = None) -> Objective:
     sc64 = L.make_scenario(cfg, dtype="float64")  # held-out rollouts in float64 whatever the training dtype
     sc64 = sc64._replace(loop=sc64.loop._replace(checkpoint_every=0))
     base64 = mj.make_gains(dtype=jnp.float64, **init)
-
-    from marse_jax.sharding import vmap_sharded
 
     @jax.jit(static_argnums=2)
     def evaluate(theta, key, n):
