@@ -26,20 +26,12 @@ setup() {
 # t LIMIT CMD...: CMD under a time limit of LIMIT s, output filtered and cut to its last lines, rc, wall time.
 t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@" 2>&1 | grep -v "Warning\|ArmParams\|warp" | tail -${TAIL:-${TAIL_DEFAULT:-30}}; echo "--- rc=${PIPESTATUS[0]} $(( $(date +%s)-s )) s"; }
 
-# tune_run TAG PATCH [marse-tune flags...]: configs/gpu.toml's tuning run (marse-tune, no held-out
-# report) writing $OUT/TAG.toml (--force), its .report.json (timing) beside it and the log $OUT/TAG.log;
-# PATCH: Python statements run before marse-tune in the same process ("" for none). Prints the step
+# tune_run TAG [marse-tune flags...]: configs/gpu.toml's tuning run (marse-tune, no held-out
+# report) writing $OUT/TAG.toml (--force), its .report.json (timing) beside it and the log $OUT/TAG.log. Prints the step
 # lines 0, 1, 2, 50, 99 (each with its time; step 0 holds the compile) and the mean time per later step.
 tune_run() {
-  local tag=$1 patch=$2; shift 2
-  local args=(--config configs/gpu.toml --out $OUT/$tag.toml --force --no-report "$@")
-  if [ -z "$patch" ]; then
-    python -m tuning.tune "${args[@]}" > $OUT/$tag.log 2>&1
-  else
-    python -c "import sys
-$patch
-from tuning.tune import main; sys.exit(main(sys.argv[1:]))" "${args[@]}" > $OUT/$tag.log 2>&1
-  fi
+  local tag=$1; shift
+  python -m tuning.tune --config configs/gpu.toml --out $OUT/$tag.toml --force --no-report "$@" > $OUT/$tag.log 2>&1
   local rc=$?; echo "rc=$rc"
   grep -E "step +(0|1|2|50|99)/|wrote|rror" $OUT/$tag.log
   [ -f $OUT/$tag.report.json ] && python -c "import json, sys
@@ -154,7 +146,7 @@ task_kernel_compile() {
 task_tune_gpu_config() {
   local TAIL_DEFAULT=20
   for dt in ${DTYPES:-float64}; do
-    t ${LIMIT:-300} bash -c 'tune_run "$@"' _ tune_gpu_$dt${M:+_m$M} "" --dtype $dt ${M:+--window-sample $M} ${TUNE_ARGS:-}
+    t ${LIMIT:-300} bash -c 'tune_run "$@"' _ tune_gpu_$dt${M:+_m$M} --dtype $dt ${M:+--window-sample $M} ${TUNE_ARGS:-}
   done
 }
 
@@ -178,48 +170,18 @@ task_profile_tune() {
 # LIMIT_HELDOUT (150).
 task_window_sample() {
   local TAIL_DEFAULT=20
-  [ "${FULL:-1}" != 0 ] && t ${LIMIT_FULL:-200} bash -c 'tune_run "$@"' _ window_sample_all "" --window-sample 0
-  for m in ${MS:-3 5}; do t ${LIMIT:-150} bash -c 'tune_run "$@"' _ window_sample_m$m "" --window-sample $m; done
+  [ "${FULL:-1}" != 0 ] && t ${LIMIT_FULL:-200} bash -c 'tune_run "$@"' _ window_sample_all --window-sample 0
+  for m in ${MS:-3 5}; do t ${LIMIT:-150} bash -c 'tune_run "$@"' _ window_sample_m$m --window-sample $m; done
   heldout window_sample $OUT/window_sample_*.toml
 }
 
-# The Pallas kernels' mass matrix by the composite-rigid-body algorithm (pallas_plant.MASS_MATRIX =
-# dynamics._mass_matrix_entries_crba, patched in) against the Newton-Euler columns (the kernels'
-# default): configs/gpu.toml's tuning run with M of the 10 windows, once per form, then the held-out cost
-# of the results, of configs/tune_init.toml and of PRIOR: $OUT/mass_matrix_*.toml, .report.json, .log,
-# heldout_mass_matrix.json. MASS_FORMS (crba ne), M (2), PRIOR (none), LIMIT (150 per run), LIMIT_HELDOUT (150).
-task_mass_matrix() {
-  local TAIL_DEFAULT=20 m=${M:-2}
-  for form in ${MASS_FORMS:-crba ne}; do
-    local patch=""
-    [ $form = crba ] && patch="import marse_jax.dynamics as D, marse_jax.pallas_plant as PP
-PP.MASS_MATRIX = D._mass_matrix_entries_crba"
-    t ${LIMIT:-150} bash -c 'tune_run "$@"' _ mass_matrix_${form}_m$m "$patch" --window-sample $m
-  done
-  heldout mass_matrix $OUT/mass_matrix_*.toml
-}
-
-# The sampled loop's law reading the updated GL history (Controller.law_state: no copy of the history
-# buffer per period) against the law reading it before the update writes it (law_state off, patched
-# in): configs/gpu.toml's tuning run with M of the 10 windows in each order, their step times, and
-# whether the two give the same gains and final loss. $OUT/law_order_{updated,old}_mM.toml, .report.json,
-# .log. M (3, as configs/gpu.toml), LIMIT (150 per run).
-task_law_order() {
-  local TAIL_DEFAULT=20 m=${M:-3}
-  t ${LIMIT:-150} bash -c 'tune_run "$@"' _ law_order_updated_m$m "" --window-sample $m
-  t ${LIMIT:-150} bash -c 'tune_run "$@"' _ law_order_old_m$m "import marse_jax.controllers as C
-for n in ('FPID', 'NFSMC', 'NCFPIDSMC'): C.CONTROLLERS[n] = C.CONTROLLERS[n]._replace(law_state=None)" --window-sample $m
-  local a=$OUT/law_order_updated_m$m.toml b=$OUT/law_order_old_m$m.toml
-  if [ -f $a ] && [ -f $b ]; then
-    diff <(gains_of $a) <(gains_of $b) && echo "law order updated / old: the same gains and final loss"
-  fi
-}
-
 # The copies left in configs/gpu.toml's compiled value_and_grad on the GPU that are not inside a fusion
-# (benchmarks/hlo_copies.py: shape, bytes, runs per call). TOP (40), LIMIT (120).
+# (benchmarks/hlo_copies.py: shape, bytes, runs per call), with the law reading the updated GL history
+# (the loop's order) and, for comparison, the history before the update writes it (--no-law-state). TOP (40), LIMIT (120).
 task_hlo_copies() {
   local TAIL_DEFAULT=45
   t ${LIMIT:-120} python benchmarks/hlo_copies.py --top ${TOP:-40} --json $OUT/hlo_copies_gpu.json
+  t ${LIMIT:-120} python benchmarks/hlo_copies.py --top ${TOP:-40} --no-law-state --json $OUT/hlo_copies_gpu_old_order.json
 }
 
 # ---- the tasks ----------------------------------------------------------------------------------
@@ -236,8 +198,6 @@ TASKS=(
   "tune-gpu-config|configs/gpu.toml's 100-step tuning run per dtype, time per step (marse-tune)"
   "profile-tune|one tuning step taken apart: forward pass, value_and_grad variants, kernel trace (profile_tune.py)"
   "window-sample|tuning runs with every window and with M of them differentiated, then their held-out costs (marse-tune, heldout.py)"
-  "mass-matrix|tuning runs with the kernels' mass matrix by CRBA and by Newton-Euler columns, then held-out costs (marse-tune, heldout.py)"
-  "law-order|tuning runs with the law reading the updated GL history and the old order, same gains? (marse-tune)"
   "hlo-copies|the copies left in configs/gpu.toml's compiled value_and_grad on the GPU (hlo_copies.py)"
 )
 

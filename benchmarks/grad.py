@@ -1,4 +1,4 @@
-"""value_and_grad of the tuning loss against its forward pass, and peak memory (issue 5).
+"""value_and_grad of the tuning loss against its forward pass, and peak memory.
 
     python benchmarks/grad.py [--seeds 1] [--horizons 1 5 10] [--checkpoint 0 100] [--backends native ffi pallas]
                               [--integrator rk4] [--substeps 2] [--gl-block 0] [--unroll 1]
@@ -13,7 +13,7 @@ model compiled by XLA) and "ffi" (the model compiled from C++ with its adjoint, 
 where it does not run), and "pallas" (the plant and the model term as Pallas kernels, their reverse
 mode as adjoint kernels: GPU; in Pallas' interpreter elsewhere). ``--integrator``, ``--gl-block``
 and ``--unroll`` change the scenario's plant integrator, GL sums (blocks of b) and loop unrolling;
-``--adjoint`` the Pallas kernels' reverse mode (``pallas_plant.ADJOINT``); ``--dtype`` the
+``--adjoint`` the Pallas kernels' reverse mode (``backends.pallas(adjoint=...)``); ``--dtype`` the
 rollouts' (``scenario.dtype``: float32 or the default float64); ``--compile-only``
 reports the compile times alone.
 """
@@ -64,7 +64,7 @@ def main(argv=None):
     ap.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
     ap.add_argument("--gl-block", type=int, default=0)
     ap.add_argument("--unroll", type=int, default=1)
-    ap.add_argument("--adjoint", choices=["kernel", "xla"], help="pallas_plant.ADJOINT: the Pallas kernels' reverse mode")
+    ap.add_argument("--adjoint", choices=["kernel", "xla"], help="the Pallas kernels' reverse mode (backends.pallas(adjoint=...))")
     ap.add_argument("--substeps", type=int, help="plant steps per control period (default: the scenario's 2)")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"], help="the scenario's dtype (rollouts, gains, theta)")
     ap.add_argument("--compile-only", action="store_true", help="compile times only (no runs)")
@@ -79,11 +79,10 @@ def main(argv=None):
     from marse_jax import config as C
     from tuning import loss as L
 
-    from marse_jax import pallas_plant
+    from marse_jax import backends as B_
     from marse_jax.ffi_plant import available
 
-    if args.adjoint:
-        pallas_plant.ADJOINT = args.adjoint
+    adjoint = args.adjoint or "kernel"
 
     dev = jax.devices()[0]
     backends = [b for b in args.backends if b != "ffi" or available()[0]]
@@ -99,6 +98,8 @@ def main(argv=None):
             scen["substeps"] = args.substeps
         cfg = C.validate_tuning({"scenario": scen, "train": {"seeds": args.seeds, "checkpoint_every": B}})
         sc = L.make_scenario(cfg)
+        if be == "pallas":
+            sc = sc._replace(backend=B_.pallas(adjoint=adjoint))
         theta = L.to_theta(base, cfg["train"]["tune"], True)
         plants, keys, _ = L.draw(jax.random.PRNGKey(0), args.seeds, sc)
         phi = jnp.asarray(0.1, args.dtype)
@@ -111,11 +112,11 @@ def main(argv=None):
         t = time.perf_counter()
         cg = jax.jit(vg).lower(theta, plants, keys).compile()
         t_cg = time.perf_counter() - t
-        row = {"backend": be, "adjoint": pallas_plant.ADJOINT, "integrator": args.integrator, "substeps": sc.loop.substeps,
+        row = {"backend": be, "adjoint": adjoint, "integrator": args.integrator, "substeps": sc.loop.substeps,
                "gl_block": args.gl_block, "unroll": args.unroll, "dtype": args.dtype, "horizon_s": T, "checkpoint_every": B, "seeds": args.seeds,
                "compile_forward_s": t_cf, "compile_value_and_grad_s": t_cg}
         if args.compile_only:
-            print(f"{be:>7} {T:6.1f} {B:6d} {t_cf:9.1f} {t_cg:8.1f}  (compile only, adjoint {pallas_plant.ADJOINT})", flush=True)
+            print(f"{be:>7} {T:6.1f} {B:6d} {t_cf:9.1f} {t_cg:8.1f}  (compile only, adjoint {adjoint})", flush=True)
             rows.append(row)
             continue
         if dev.platform == "gpu":

@@ -25,7 +25,7 @@ import time
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp  # noqa: E402
+
 import numpy as np  # noqa: E402
 
 from marse_jax.config import ConfigError, load_gain_file, load_toml, validate_tuning  # noqa: E402

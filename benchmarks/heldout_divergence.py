@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 
 import marse_jax as mj  # noqa: E402
 from marse_jax.config import find_config, load_toml, validate_tuning  # noqa: E402
+from marse_jax.gradients import Whole  # noqa: E402
 from tuning import loss as L  # noqa: E402
 from tuning.objective import make_objective  # noqa: E402
 
@@ -37,7 +38,7 @@ def main(argv=None):
     cfg = validate_tuning({**raw, "train": {**raw.get("train", {}), "seed": args.seed}})
     cfg["train"]["init"] = find_config(cfg["train"]["init"], beside=find_config(doc["config"]))
     obj = make_objective(cfg)
-    sc = L.make_scenario(cfg, dtype="float64")._replace(loop=L.make_scenario(cfg).loop._replace(checkpoint_every=0, grad_window=0))
+    sc = L.make_scenario(cfg, dtype="float64")._replace(loop=L.make_scenario(cfg).loop._replace(gradient=Whole()))
     gains = mj.make_gains(**{k: np.asarray(v, np.float64) for k, v in obj.gains(theta).items()})
     plants, keys, z = L.draw(obj.heldout_key, args.heldout, sc)
     one = jax.jit(jax.vmap(lambda p, k: L.rollout_cost(gains, p, k, sc, exact_sign=True)))

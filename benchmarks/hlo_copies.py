@@ -11,78 +11,15 @@ and how many times it runs per call: the product of the trip counts of the while
         [--forward] [--no-law-state] [--json FILE] [--hlo FILE.gz]
 """
 import argparse
-import collections
 import gzip
 import json
 import os
-import re
 import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from benchmarks.kernels import _nbytes, computations, opcode  # noqa: E402
-
-
-def parse(txt):
-    """{computation: [instruction lines]} of an HLO module's text (kernels.computations), and the
-    entry computation's name under "__entry__"."""
-    comps = computations(txt)
-    comps["__entry__"] = re.search(r"^ENTRY\s+%?([\w.\-]+)", txt, re.M).group(1)
-    return comps
-
-
-def multipliers(comps):
-    """How many times each computation runs per call of the entry: trip counts multiplied along while
-    bodies (conditions, calls and conditional branches count once; fusions are not followed)."""
-    mult = collections.Counter()
-    fused = set()
-
-    def visit(c, k):
-        mult[c] += k
-        for line in comps.get(c, []):
-            op = opcode(line)
-            if op == "fusion":
-                fused.update(re.findall(r"calls=%([\w.\-]+)", line))
-            elif op == "while":
-                n = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
-                n = int(n.group(1)) if n else 1
-                visit(re.search(r"body=%([\w.\-]+)", line).group(1), k * n)
-                visit(re.search(r"condition=%([\w.\-]+)", line).group(1), k * (n + 1))
-            elif op in ("call", "conditional", "async-start", "custom-call"):
-                # (reduce, scatter, sort, map: their computations run per element inside the op)
-                m = re.search(r"branch_computations=\{([^}]*)\}", line)
-                callees = re.findall(r"%([\w.\-]+)", m.group(1)) if m else re.findall(r"(?:to_apply|calls)=%([\w.\-]+)", line)
-                callees += re.findall(r"(?:true|false)_computation=%([\w.\-]+)", line)
-                for callee in callees:
-                    visit(callee, k)
-
-    visit(comps["__entry__"], 1)
-    return mult, fused
-
-
-def copies(txt):
-    comps = parse(txt)
-    mult, fused = multipliers(comps)
-    rows = collections.defaultdict(lambda: {"count": 0, "bytes": 0})
-    for c, lines in comps.items():
-        if c == "__entry__" or c in fused or not mult.get(c):
-            continue
-        for line in lines:
-            if opcode(line) not in ("copy", "copy-start"):
-                continue
-            shape = line.split(" = ", 1)[1].split(" ", 1)[0]
-            op = re.search(r'op_name="([^"]*)"', line)
-            r = rows[(c, shape)]
-            r["count"] += 1
-            r["bytes"] = _nbytes(shape)
-            r["runs"] = mult[c]
-            r["op_name"] = op.group(1)[-160:] if op else ""
-    out = [{"computation": c, "shape": s, "copies": r["count"], "bytes_each": r["bytes"], "runs_per_call": r["runs"],
-            "executions_per_call": r["count"] * r["runs"], "bytes_per_call": r["count"] * r["runs"] * r["bytes"],
-            "op_name": r["op_name"]} for (c, s), r in rows.items()]
-    out.sort(key=lambda r: -r["bytes_per_call"])
-    return out
+from marse_jax.hlo import copies  # noqa: E402
 
 
 def main(argv=None):
@@ -115,23 +52,21 @@ def main(argv=None):
     cli += ["--window-sample", str(a.window_sample)] if a.window_sample is not None else []
     cli += ["--duration", str(a.duration)] if a.duration else []
     cli += ["--grad-window", str(a.grad_window)] if a.grad_window is not None else []
-    if a.no_law_state:
-        import marse_jax.controllers as C
-
-        for n in ("FPID", "NFSMC", "NCFPIDSMC"):
-            C.CONTROLLERS[n] = C.CONTROLLERS[n]._replace(law_state=None)
     cfg, table = load_config(_parse(cli))
     if a.backend:
         cfg["scenario"]["backend"] = a.backend
+    from marse_jax.controllers import get_controller
     from tuning.objective import make_objective
 
-    tuner = Tuner(cfg, make_objective(cfg, init=table))
+    ctrl = None
+    if a.no_law_state:  # the law reading the history before the update writes it: a variant of the controller
+        ctrl = get_controller(cfg["scenario"]["controller"])._replace(law_state=None)
+    obj = make_objective(cfg, init=table, controller=ctrl)
+    tuner = Tuner(cfg, obj)
     st = tuner.init_state()
     t0 = time.perf_counter()
     fn = tuner._vg
     if a.forward:
-        import tuning.loss as L
-
         def loss(theta, key, phi):
             return tuner.objective.loss(theta, key, phi)
 

@@ -1,4 +1,4 @@
-"""The tuning loss and its gradient in float32 against float64 on the same draws (issue 5).
+"""The tuning loss and its gradient in float32 against float64 on the same draws.
 
     python benchmarks/precision.py [--horizons 0.3 3] [--seeds 8] [--backend native] [--integrator euler]
                                    [--substeps 1] [--gl-block 64] [--grad-window S] [--json FILE]

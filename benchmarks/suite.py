@@ -1,4 +1,4 @@
-"""Closed-loop arm-steps/s against batch size, side by side in one process (issue 6).
+"""Closed-loop arm-steps/s against batch size, side by side in one process.
 
     python benchmarks/suite.py [--batches 1 16 256 ...] [--steps 256] [--dtype float32] [--json FILE]
 

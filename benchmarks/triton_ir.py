@@ -20,6 +20,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from marse_jax.config import atomic_write  # noqa: E402
+from marse_jax.hlo import launch_counts  # noqa: E402
 
 
 def main(argv=None):
@@ -53,7 +54,7 @@ def main(argv=None):
     t = time.perf_counter()
     text = jax.jit(jax.value_and_grad(f)).trace(theta).lower(lowering_platforms=("cuda",)).as_text()
     calls = [line for line in text.splitlines() if "xla.gpu.triton" in line]
-    launches = _launch_counts(text)
+    launches = launch_counts(text)
 
     def label(c):  # operands -> results: e.g. the plant step's adjoint with drawn parameters is 27 -> 3
         m = re.search(r"%[\w#]+(?::(\d+))? = stablehlo.custom_call @__gpu\$xla.gpu.triton\(([^)]*)\)", c)
@@ -69,35 +70,6 @@ def main(argv=None):
     if args.json:
         atomic_write(args.json, json.dumps({"config": args.config, "calls": [{"name": n, "bytes": s, "launches": k}
                                                                             for n, s, k in zip(names, sizes, launches)]}, indent=1))
-
-
-def _launch_counts(text):
-    """For each Triton call site of a lowered module (in text order): how many times one evaluation of
-    the module runs it -- the calls of the function holding it, counted back to the entry function
-    through every caller (the kernels' jitted launches are private functions called from several
-    places). Calls inside loops count once: a launch site, not a dynamic count."""
-    bodies, order = {}, []
-    for chunk in re.split(r"\n\s*func\.func ", "\n" + text)[1:]:
-        m = re.match(r"(?:(?:public|private) )?@([\w.$-]+)", chunk)
-        if m:
-            bodies[m.group(1)] = chunk
-            order.append(m.group(1))
-    callers = {name: [] for name in bodies}
-    for g, body in bodies.items():
-        for f in re.findall(r"call @([\w.$-]+)\(", body):
-            if f in callers:
-                callers[f].append(g)
-    memo = {}
-
-    def count(f):
-        if f not in memo:
-            memo[f] = sum(count(g) for g in callers[f]) if callers[f] else 1
-        return memo[f]
-
-    out = []
-    for name in order:
-        out += [count(name)] * sum("xla.gpu.triton" in line for line in bodies[name].splitlines())
-    return out
 
 
 if __name__ == "__main__":

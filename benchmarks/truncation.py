@@ -1,4 +1,4 @@
-"""How the tuning gradient behaves with the horizon, whole and truncated (issue 5; ``train.grad_window_s``).
+"""How the tuning gradient behaves with the horizon, whole and truncated (``train.grad_window_s``).
 
     python benchmarks/truncation.py [--config configs/gpu.toml] [--horizons 1 3 10] [--windows 0 1]
                                     [--seeds 8] [--backend ffi] [--json FILE]

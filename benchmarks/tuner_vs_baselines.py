@@ -44,7 +44,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from marse_jax.config import ConfigError, find_config, load_toml, validate_tuning  # noqa: E402
+from marse_jax.config import ConfigError, apply_overrides, find_config, load_toml, validate_tuning  # noqa: E402
 from marse_jax.outputs import OutputError, check_file, write_file  # noqa: E402
 from tuning.loss import DIVERGED_COST  # noqa: E402
 from tuning.objective import make_objective  # noqa: E402
@@ -129,6 +129,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     ap.add_argument("--heldout", type=int, default=64, help="held-out rollouts per evaluation")
     ap.add_argument("--steps", type=int, help="override train.steps (the gradient run, hence every budget)")
+    ap.add_argument("--set", nargs="+", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override config keys, for example train.learning_rate=0.1 train.seeds=16 (TOML values)")
     ap.add_argument("--methods", nargs="+", default=["gradient", "cmaes", "random"], choices=["gradient", "cmaes", "random"])
     ap.add_argument("--draws-per-candidate", type=int, default=1,
                     help="training draws each gradient-free candidate is scored on (common to a generation; default 1)")
@@ -155,9 +157,10 @@ def main(argv=None):
                 budgets = dict(zip(prev["seeds"], prev["methods"]["gradient"]["wall_s"]))
             except (OSError, ValueError, KeyError) as exc:
                 raise ConfigError(f"--into {args.into!r}: not an output of this script ({exc})")
-            if sorted(args.seeds) != sorted(prev["seeds"]) or args.heldout != prev["heldout_rollouts"] or args.config != prev["config"]:
-                raise ConfigError(f"--into {args.into!r} holds seeds {prev['seeds']}, {prev['heldout_rollouts']} held-out rollouts and "
-                                  f"{prev['config']}; give the same --seeds, --heldout and --config")
+            if sorted(args.seeds) != sorted(prev["seeds"]) or args.heldout != prev["heldout_rollouts"] or args.config != prev["config"] \
+                    or args.set != prev.get("settings", []):
+                raise ConfigError(f"--into {args.into!r} holds seeds {prev['seeds']}, {prev['heldout_rollouts']} held-out rollouts, "
+                                  f"{prev['config']} and settings {prev.get('settings', [])}; give the same --seeds, --heldout, --config and --set")
             args.out, args.force = args.into, True
             png = args.out[: -len(".json")] + ".png"
         for p, arg in ((args.out, "--out"), (png, "--out (its .png)")):
@@ -165,6 +168,7 @@ def main(argv=None):
         base_cfg = load_toml(args.config)
         if args.steps is not None:
             base_cfg.setdefault("train", {})["steps"] = args.steps
+        base_cfg = apply_overrides(base_cfg, args.set)
         validate_tuning(base_cfg)
     except (ConfigError, OutputError) as exc:
         print(f"tuner_vs_baselines: {exc}", file=sys.stderr)
@@ -217,7 +221,7 @@ def main(argv=None):
         g, c = np.array(methods["gradient"]["heldout"]), np.array(methods["cmaes"]["heldout"])
         summary["gradient_lower_than_cmaes"] = int(np.sum(g < c))
         summary["median_reduction_vs_cmaes"] = float(1 - np.median(g) / np.median(c))
-    doc = {"config": args.config, "seeds": args.seeds, "heldout_rollouts": args.heldout, "population": POP, "sigma": SIGMA,
+    doc = {"config": args.config, "settings": args.set, "seeds": args.seeds, "heldout_rollouts": args.heldout, "population": POP, "sigma": SIGMA,
            "initial": initial, "methods": methods, "summary": summary,
            "machine": {"cpus": os.cpu_count(), "devices": jax.device_count(), "backend": jax.default_backend()}}
     write_file(png, _plot(methods), mode="wb")

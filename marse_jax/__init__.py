@@ -4,10 +4,12 @@ Public names are re-exported here; the modules hold one topic each:
 ``params`` (the arm's parameter pytree), ``draws`` (plant draws as an affine family of a few scalars), ``dynamics`` (kinematics, M, C, G), ``plant``
 (non-idealities and the integration step), ``mjcf`` (the MuJoCo model of the same arm),
 ``fractional`` (Grunwald-Letnikov operators), ``controllers`` (FPID, NFSMC, NCFPIDSMC and
-baselines), ``references``, ``loop`` (the closed loop, two modes, native or MJX plant),
+baselines), ``references``, ``loop`` (the closed loop, two modes), ``backends`` (the plant's
+implementations as values: native XLA, C++ ffi, Pallas, MJX),
 ``metrics``, ``mjx_plant`` (MuJoCo MJX as the plant), ``sharding`` (batches over local devices),
 ``mc`` (the ``marse-mc`` Monte-Carlo CLI). Gain tuning is in the ``tuning`` package.
 """
+from . import backends as backends
 from .dynamics import bias_forces as bias_forces
 from .dynamics import forward_dynamics as forward_dynamics
 from .dynamics import forward_kinematics as forward_kinematics

@@ -13,6 +13,7 @@ import tomllib
 
 import numpy as np
 
+from marse_jax import backends
 from marse_jax.controllers import CONTROLLERS, GAIN_FIELDS, GAIN_KEYS, MU_RANGE  # noqa: F401
 from marse_jax.outputs import write_file as atomic_write  # noqa: F401  (one file, renamed into place)
 
@@ -117,9 +118,10 @@ def validate_tuning(cfg: dict) -> dict:
         _fail("scenario.reference", f"unknown reference {s['reference']!r}", "use 'hand_to_mouth' or 'sine'")
     if s["mode"] not in ("sampled", "continuous"):
         _fail("scenario.mode", f"unknown mode {s['mode']!r}", "use 'sampled' or 'continuous'")
-    if s["backend"] not in ("auto", "native", "ffi", "pallas"):
-        _fail("scenario.backend", f"unknown backend {s['backend']!r}", "use 'auto', 'native', 'ffi' or 'pallas'")
-    if s["backend"] in ("ffi", "pallas") and s["mode"] != "sampled":
+    names = ("auto",) + tuple(n for n in backends.NAMES if n != "mjx")  # (MJX needs a model per plant draw: marse-mc only)
+    if s["backend"] not in names:
+        _fail("scenario.backend", f"unknown backend {s['backend']!r}", f"use one of {list(names)}")
+    if s["backend"] in backends.SAMPLED_ONLY and s["mode"] != "sampled":
         _fail("scenario.backend", f"'{s['backend']}' compiles the sampled-data loop's model", "use mode = 'sampled', or backend 'auto' / 'native'")
     if s["integrator"] not in ("rk4", "euler"):
         _fail("scenario.integrator", f"unknown integrator {s['integrator']!r}", "use 'rk4' or 'euler' (semi-implicit), the sampled mode's plant step")
@@ -209,6 +211,26 @@ def load_toml(path: str) -> dict:
         raise ConfigError(f"config file {path!r} does not exist; give an existing path") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path!r} is not valid TOML: {exc}") from None
+
+
+def apply_overrides(cfg: dict, settings) -> dict:
+    """``cfg`` with ``SECTION.KEY=VALUE`` settings applied (VALUE in TOML syntax: ``0.1``, ``"rk4"``,
+    ``[50.0, 110.0]``, ``true``); a copy, to be validated by :func:`validate_tuning`."""
+    out = {sec: dict(v) if isinstance(v, dict) else v for sec, v in cfg.items()}
+    for item in settings:
+        key, eq, value = item.partition("=")
+        sec, dot, name = key.strip().partition(".")
+        if not (eq and dot and sec and name):
+            raise ConfigError(f"setting {item!r}: expected SECTION.KEY=VALUE, for example train.learning_rate=0.1")
+        try:
+            parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise ConfigError(f"setting {item!r}: the value {value.strip()!r} is not a TOML value; "
+                              f'quote strings ({sec}.{name}="...")') from None
+        if not isinstance(out.setdefault(sec, {}), dict):
+            raise ConfigError(f"setting {item!r}: {sec!r} is not a table of the config")
+        out[sec][name.strip()] = parsed
+    return out
 
 
 def load_gain_file(path: str):

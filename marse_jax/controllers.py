@@ -31,6 +31,7 @@ Paper laws (error e = theta_d - theta, eq 7):
 """
 from __future__ import annotations
 
+from types import MappingProxyType
 from typing import Callable, NamedTuple
 
 import jax
@@ -86,7 +87,7 @@ def make_gains(dtype=jnp.float64, **values) -> Gains:
 
 
 class ControlOptions(NamedTuple):
-    """Static choices; every ambiguity of the paper (NOTES §2) with the paper's reading as default."""
+    """Static choices; every ambiguity of the paper (docs/paper.md, "Assumptions") with the paper's reading as default."""
 
     eq8: str = "paper"  # (a) "paper": alpha*mu*D^{mu+1} e in eq 8/10; "derivative": alpha*D^{mu+1} e
     share_mu: bool = True  # (b) the surface uses FPID's mu (True) or Gains.mu_s (False)
@@ -97,7 +98,7 @@ class ControlOptions(NamedTuple):
     model_friction: bool = True  # (d) u_eq includes the nominal friction F (eq 10's X F term)
     gl_block: int = 0  # GL sums: 0 = one ring-buffer sum per step; b > 0 = in blocks of b steps (FFT far part)
     # the blocks' flush: "xla", "pallas" (its multiply-and-sum as one Pallas kernel: marse_jax.pallas_gl;
-    # b a power of 2 on a GPU), or "auto": "pallas" in rollouts with backend "pallas" when b is one
+    # b a power of 2 on a GPU), or "auto": "pallas" in rollouts on the Pallas backend when b is one
     gl_flush: str = "auto"
 
     def validate(self) -> "ControlOptions":
@@ -117,12 +118,13 @@ class ControlOptions(NamedTuple):
             raise ValueError(f"ControlOptions.gl_flush = {self.gl_flush!r}; use 'auto', 'xla' or 'pallas'")
         return self
 
-    def resolved(self, backend: str) -> "ControlOptions":
-        """These options with ``gl_flush="auto"`` made definite for a rollout on ``backend``."""
+    def resolved(self, preferred: str) -> "ControlOptions":
+        """These options with ``gl_flush="auto"`` made definite for a rollout whose backend prefers
+        the flush ``preferred`` (``backends.Plant.gl_flush``; "pallas" needs b a power of 2)."""
         if self.gl_flush != "auto":
             return self
         b = self.gl_block
-        return self._replace(gl_flush="pallas" if backend == "pallas" and b > 0 and b & (b - 1) == 0 else "xla")
+        return self._replace(gl_flush="pallas" if preferred == "pallas" and b > 0 and b & (b - 1) == 0 else "xla")
 
 
 def switch(s, options: ControlOptions):
@@ -229,7 +231,7 @@ class Controller(NamedTuple):
     # law_state(state, updated) -> the state to give law when update(state, ..., e) has already run
     # with the same sample e: state with updated's history buffer (the slot just written weighs 0
     # in the law's sums: the same values), so that the law's read of the buffer follows its write
-    # and the buffer is updated in place (loop._control_period). None: law reads state.
+    # and the buffer is updated in place (loop._sampled_step). None: law reads state.
     law_state: Callable | None = None
 
 
@@ -447,7 +449,9 @@ PID = _pid()
 CTPD = _computed_torque()
 SMC = _classical_smc()
 
-CONTROLLERS = {c.name: c for c in (NCFPIDSMC, NFSMC, FPID, PID, CTPD, SMC)}
+# The registry, read-only: a variant is a value of its own (``NCFPIDSMC._replace(...)``, passed where a
+# controller is taken), never an entry changed in place.
+CONTROLLERS = MappingProxyType({c.name: c for c in (NCFPIDSMC, NFSMC, FPID, PID, CTPD, SMC)})
 
 
 def get_controller(name: str) -> Controller:

@@ -231,100 +231,14 @@ def _mass_matrix_entries(links):
     """M as a 7x7 nested list of scalars: column j is the Newton-Euler torque of qdd = e_j with
     zero velocity and gravity (links before j stay at rest, so their outward pass is skipped).
 
-    The XLA form's mass matrix (mass_matrix, dynamics_terms, forward_dynamics). The
-    composite-rigid-body form (_mass_matrix_entries_crba) has fewer operations but is no faster
-    through XLA:CPU, whose fusion duplicates shared subexpressions into each entry
-    (``python benchmarks/mass_matrix.py``)."""
+    The mass matrix of the XLA form (mass_matrix, dynamics_terms, forward_dynamics) and of the
+    Pallas kernels. (The C++ step, csrc/plant_step.cc, uses the composite-rigid-body algorithm.)"""
     cols = []
     for j in range(N_JOINTS):
         e = [0.0] * N_JOINTS
         e[j] = 1.0
         cols.append(_newton_euler(links, None, e, (0.0, 0.0, 0.0), first=j))
     return [[cols[min(i, j)][max(i, j)] for j in range(N_JOINTS)] for i in range(N_JOINTS)]
-
-
-def _sym(S):  # 6-tuple (xx, yy, zz, xy, xz, yz) of a symmetric 3x3 as a row-major 9-tuple
-    xx, yy, zz, xy, xz, yz = S
-    return (xx, xy, xz, xy, yy, yz, xz, yz, zz)
-
-
-def _rotate_sym(R, S):
-    """R S R^T for symmetric S (6-tuple), as a 6-tuple."""
-    S9 = _sym(S)
-    A = [_sum([_mul(R[3 * r + k], S9[3 * k + c]) for k in range(3)]) for r in range(3) for c in range(3)]
-    out = lambda r, c: _sum([_mul(A[3 * r + k], R[3 * c + k]) for k in range(3)])
-    return (out(0, 0), out(1, 1), out(2, 2), out(0, 1), out(0, 2), out(1, 2))
-
-
-def _mass_matrix_entries_crba(links):
-    """M as a 7x7 nested list of scalars, by the composite-rigid-body algorithm (Featherstone,
-    Rigid Body Dynamics Algorithms, sec 6.2) in the links' modified-DH frames.
-
-    The composite body of links i..6 is held in frame i as its mass m, first moment h = m c and
-    rotational inertia J about the frame's origin. Adding the child's composite (frame i+1 at p,
-    rotated by R): h += R h' + m' p and J += R J' R^T + m'(|p|^2 1 - p p^T) + 2 (p . R h') 1
-    - p (R h')^T - (R h') p^T (parallel axes). A unit acceleration of joint j (about z_j) asks of
-    that composite the moment n = J e_z and the force f = e_z x h: M_jj = n_z, and M_ij (i < j) is
-    the z moment of (f, n) carried inward to frame i (f <- R f, n <- R n + p x R f), the inward pass
-    of Newton-Euler. Symmetric by construction; the lower triangle is formed and mirrored.
-
-    Meant for the Pallas kernels (``pallas_plant.MASS_MATRIX = _mass_matrix_entries_crba``), where
-    each thread runs the scalar code once: configs/gpu.toml's plant-step kernel 78 -> 72 kB of Triton
-    IR, its adjoint 134 -> 128 kB (benchmarks/triton_ir.py); they keep the Newton-Euler columns until
-    a GPU has timed the two (`bash benchmarks/gpu.sh mass-matrix`). Not for the XLA form:
-    its jaxpr has 2 543 equations against the Newton-Euler columns' 4 341, but XLA:CPU's fusion
-    duplicates the shared subexpressions into each of the 28 entries, so the compiled programs are
-    no smaller (vmapped M: 6 473 against 5 504 multiplies, and 1.3-1.6x slower to run; a 100-step
-    Euler rollout's value_and_grad 39 383 against 40 889, as fast; ``python benchmarks/mass_matrix.py``,
-    results/bench/mass_matrix_cpu.json). The C++ step (csrc/plant_step.cc) uses the same algorithm.
-    """
-    comp = [None] * N_JOINTS
-    for i in reversed(range(N_JOINTS)):
-        _, _, c, I, m = links[i]
-        h = _scal(m, c)
-        cc = _sum([_mul(c[k], c[k]) for k in range(3)])
-        # J = I + m (|c|^2 1 - c c^T) about the origin; I is the (symmetric) inertia at the com
-        J = [
-            _sum([I[0], _mul(m, _sum([cc, _neg(_mul(c[0], c[0]))]))]),
-            _sum([I[4], _mul(m, _sum([cc, _neg(_mul(c[1], c[1]))]))]),
-            _sum([I[8], _mul(m, _sum([cc, _neg(_mul(c[2], c[2]))]))]),
-            _sum([I[1], _neg(_mul(h[0], c[1]))]),
-            _sum([I[2], _neg(_mul(h[0], c[2]))]),
-            _sum([I[5], _neg(_mul(h[1], c[2]))]),
-        ]
-        if i + 1 < N_JOINTS:
-            R, p = links[i + 1][0], links[i + 1][1]
-            mc, hc, Jc = comp[i + 1]
-            hr = _mv(R, hc)
-            Jr = _rotate_sym(R, Jc)
-            pp = _sum([_mul(p[k], p[k]) for k in range(3)])
-            ph2 = _mul(2.0, _sum([_mul(p[k], hr[k]) for k in range(3)]))
-            diag = _sum([_mul(mc, pp), ph2])
-            idx = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-            for e, (r, s_) in enumerate(idx):
-                # -(m' p_r p_s + p_r hr_s + hr_r p_s) off the diagonal of the parallel-axis term
-                off = _sum([_mul(mc, _mul(p[r], p[s_])), _mul(p[r], hr[s_]), _mul(hr[r], p[s_])])
-                J[e] = _sum([J[e], Jr[e], diag if r == s_ else 0.0, _neg(off)])
-            m = _sum([m, mc])
-            h = _add(h, hr, _scal(mc, p))
-        comp[i] = (m, h, tuple(J))
-    M = [[None] * N_JOINTS for _ in range(N_JOINTS)]
-    for j in range(N_JOINTS):
-        _, h, J = comp[j]
-        n = (J[4], J[5], J[2])  # J e_z: (xz, yz, zz)
-        f = (_neg(h[1]), h[0], 0.0)
-        M[j][j] = n[2]
-        for i in reversed(range(j)):
-            R, p = links[i + 1][0], links[i + 1][1]
-            f = _mv(R, f)
-            if i == 0:  # only the z moment is needed
-                n_z = _sum([_mul(R[6], n[0]), _mul(R[7], n[1]), _mul(R[8], n[2]),
-                            _mul(p[0], f[1]), _neg(_mul(p[1], f[0]))])
-                n = (None, None, n_z)
-            else:
-                n = _add(_mv(R, n), _cross(p, f))
-            M[j][i] = M[i][j] = n[2]
-    return M
 
 
 def _cholesky_solve(M, b):
@@ -406,7 +320,7 @@ def _id_fwd(params, q, qd, qdd):
 def _id_bwd(res, g):
     # The VJP taken here, as one unit, is what keeps reverse mode fast: left to autodiff inside a
     # rollout's scan (plain or under jax.checkpoint) the same recursion cost 5-8 ms per control step
-    # on CPU instead of ~0.2 ms (measured, issue 5 note); the slow part was the cotangent of qd.
+    # on CPU instead of ~0.2 ms (measured); the slow part was the cotangent of qd.
     _, vjp = jax.vjp(_inverse_dynamics, *res)
     return vjp(g)
 

@@ -4,7 +4,7 @@
 
 (eq 35 with the binomial coefficients of eq 36 written as a recursion). Negative mu gives the
 fractional integral. The history before t = 0 is zero, so this is the Riemann–Liouville operator
-with zero initial history (for orders above 1 initial values matter: see ``NOTES.md`` §3).
+with zero initial history (for orders above 1 initial values matter: the Caputo form, ``ControlOptions.fractional``).
 ``L`` is the memory length in samples (the short-memory principle); full memory is L = k + 1.
 
 Three forms, one set of weights:

@@ -33,6 +33,22 @@ import sys
 import time
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import backends
+from . import params as P
+from . import references as RF
+from .config import ConfigError, find_config, load_gain_file
+from .controllers import ControlOptions, get_controller, make_gains
+from .draws import Family
+from .loop import LoopConfig, rollout
+from .metrics import compute_metrics
+from .mjx_plant import mjx_models
+from .outputs import OutputError, check_folder, staged_folder, write_file
+from .sharding import cpu_codegen_flags, map_sharded, shard_batch, use_all_cpu_cores
+
 METRICS = ("rmse", "max_abs_error", "peak_torque", "rms_torque", "chattering")
 
 
@@ -47,8 +63,6 @@ class Draws(NamedTuple):
 def sample_draws(seed: int, index, ranges: dict, dtype):
     """Draws for the integer indices ``index`` (each from fold_in(PRNGKey(seed), i)); the same
     numbers, to rounding, whatever ``dtype``."""
-    import jax
-    import jax.numpy as jnp
 
     def one(i):
         k = jax.random.fold_in(jax.random.PRNGKey(seed), i)
@@ -63,21 +77,18 @@ def sample_draws(seed: int, index, ranges: dict, dtype):
     return jax.vmap(one)(jnp.asarray(index))
 
 
-def _plants(robot, draws: Draws, nominal_mass, backend="native"):
-    """The draws' plants and nominal models (stacked). For ``backend="pallas"`` as
+def _plants(robot, draws: Draws, nominal_mass, drawn=False):
+    """The draws' plants and nominal models (stacked). For a backend that takes them so
+    (``backends.Plant.drawn``: the Pallas kernels) as
     :class:`marse_jax.draws.Drawn` of two affine families -- the plant in (body mass, friction
     scale), the model in its mass error -- so that the kernels compile the families in and take
     z per arm (3 / 24 s to compile the step / its adjoint on an H100 instead of 22 / 166 s for the
     parameters as operands: README, Pallas section); every other backend reads the same numbers."""
-    import jax
-    import jax.numpy as jnp
 
-    from . import params as P
 
     make_plant = lambda b, f: P.scale_params(P.add_human_arm(robot, b), 1.0, f)
     make_model = lambda e: P.scale_params(P.add_human_arm(robot, nominal_mass), 1.0 + e, 1.0)
-    if backend == "pallas":
-        from .draws import Family
+    if drawn:
 
         fp = Family(lambda z: make_plant(z[0], z[1]), 2, scale=(nominal_mass, 1.0))
         fm = Family(lambda z: make_model(z[0]), 1, scale=(0.2,))
@@ -89,8 +100,6 @@ def _plants(robot, draws: Draws, nominal_mass, backend="native"):
 
 def _q0(setup, plant):
     """Every rollout starts at rest on the reference's first pose."""
-    import jax.numpy as jnp
-
     return setup.reference(jnp.asarray(0.0, plant.mass.dtype))[0]
 
 
@@ -103,20 +112,22 @@ class Setup(NamedTuple):
     options: object
     robot: object
     nominal_mass: float
-    backend: str
+    backend: str  # a name of marse_jax.backends.NAMES
+
+
+def _drawn(setup: Setup) -> bool:
+    """Whether the backend takes the plant draws as a family (the Pallas kernels); MJX takes one
+    model per draw instead (make_chunk_fn's second argument)."""
+    return setup.backend != "mjx" and backends.get(setup.backend).drawn
 
 
 def make_chunk_fn(setup: Setup):
     """A jitted function (draws, mjx_models or None) -> per-draw metrics, sharded over devices."""
-    import jax
 
-    from .loop import rollout
-    from .metrics import compute_metrics
-    from .sharding import map_sharded, shard_batch
 
     def per_draw(d, plant, nominal, mjx_model):
         tr = rollout(plant, nominal, setup.controller, setup.gains, setup.reference, setup.duration, d.key,
-                     cfg=setup.cfg, options=setup.options, backend=setup.backend, mjx_model=mjx_model,
+                     cfg=setup.cfg, options=setup.options, backend=setup.backend if mjx_model is None else backends.mjx(mjx_model),
                      disturbance_scale=d.sigma / setup.cfg.disturbance_sigma, q0=_q0(setup, plant))
         m = compute_metrics(tr)
         out = {k: m[k] for k in METRICS}
@@ -124,7 +135,7 @@ def make_chunk_fn(setup: Setup):
         return out
 
     def local(_, draws):
-        plant, nominal = _plants(setup.robot, draws, setup.nominal_mass, setup.backend)
+        plant, nominal = _plants(setup.robot, draws, setup.nominal_mass, _drawn(setup))
         return jax.vmap(lambda d, p, n: per_draw(d, p, n, None))(draws, plant, nominal)
 
     def chunk(draws, mjx_models):
@@ -139,9 +150,6 @@ def make_chunk_fn(setup: Setup):
 
 def run(setup: Setup, n: int, seed: int, ranges: dict, chunk_per_device: int, progress=True, dtype=None):
     """Metrics of n draws as numpy arrays, plus timing. Chunks of chunk_per_device x devices."""
-    import jax
-    import numpy as np
-
     dtype = dtype or setup.robot.mass.dtype
     n_dev = jax.device_count()
     C = max(1, chunk_per_device) * n_dev
@@ -154,7 +162,6 @@ def run(setup: Setup, n: int, seed: int, ranges: dict, chunk_per_device: int, pr
         draws = sample_draws(seed, idx, ranges, dtype)
         models = None
         if setup.backend == "mjx":
-            from .mjx_plant import mjx_models
 
             plant, _ = _plants(setup.robot, draws, setup.nominal_mass)
             h = setup.cfg.h / setup.cfg.substeps if setup.cfg.mode == "sampled" else setup.cfg.h
@@ -184,8 +191,6 @@ def run(setup: Setup, n: int, seed: int, ranges: dict, chunk_per_device: int, pr
 
 
 def _stats(x):
-    import numpy as np
-
     if x.shape[0] == 0:
         return None
     return {"mean": x.mean(0).tolist(), "p50": np.percentile(x, 50, axis=0).tolist(),
@@ -193,8 +198,6 @@ def _stats(x):
 
 
 def summarize(res, draws, ranges, n_bins=8, n_worst=5):
-    import numpy as np
-
     div = res["diverged"].astype(bool)
     ok = ~div
     summary = {"n": int(div.size), "diverged": int(div.sum())}
@@ -221,14 +224,11 @@ def summarize(res, draws, ranges, n_bins=8, n_worst=5):
 
 
 def plot(out_dir, setup: Setup, res, draws, summary, seed, ranges, dtype):
-    import jax
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    from .loop import rollout
 
     files = {}
     ok = ~res["diverged"].astype(bool)
@@ -244,16 +244,15 @@ def plot(out_dir, setup: Setup, res, draws, summary, seed, ranges, dtype):
     worst = [w["draw"] for w in summary["worst"][:3]]
     fig, axes = plt.subplots(len(worst), 1, figsize=(7, 2.2 * max(1, len(worst))), squeeze=False)
     d_all = sample_draws(seed, np.asarray(worst), ranges, dtype)
-    plant, nominal = _plants(setup.robot, d_all, setup.nominal_mass, setup.backend)
+    plant, nominal = _plants(setup.robot, d_all, setup.nominal_mass, _drawn(setup))
     models = None
     if setup.backend == "mjx":
-        from .mjx_plant import mjx_models
 
         models = mjx_models(plant, setup.cfg.h / setup.cfg.substeps if setup.cfg.mode == "sampled" else setup.cfg.h, setup.cfg.integrator)
 
     def one(d, p, nm, mm):
         return rollout(p, nm, setup.controller, setup.gains, setup.reference, setup.duration, d.key, cfg=setup.cfg,
-                       options=setup.options, backend=setup.backend, mjx_model=mm,
+                       options=setup.options, backend=setup.backend if mm is None else backends.mjx(mm),
                        disturbance_scale=d.sigma / setup.cfg.disturbance_sigma, q0=_q0(setup, p))
 
     trs = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None if models is None else 0)))(d_all, plant, nominal, models)
@@ -297,7 +296,7 @@ def _parse(argv):
     ap.add_argument("--seeds", type=int, default=256, help="number of draws")
     ap.add_argument("--duration", type=float, default=2.0, help="s per rollout")
     ap.add_argument("--mode", default="sampled", choices=["sampled", "continuous"])
-    ap.add_argument("--backend", default="native", choices=["native", "mjx", "ffi", "pallas"],
+    ap.add_argument("--backend", default="native", choices=backends.NAMES,
                     help="plant dynamics: native (our jnp code), mjx (MuJoCo MJX), ffi (our model in C++, CPU, sampled mode), "
                          "pallas (our model as single Pallas kernels, GPU, sampled mode)")
     ap.add_argument("--reference", default="hand_to_mouth", choices=["hand_to_mouth", "sine"])
@@ -321,8 +320,6 @@ def _parse(argv):
 
 
 def _check(args):
-    from .config import ConfigError
-
     def bad(key, msg, fix):
         raise ConfigError(f"--{key}: {msg}; {fix}")
 
@@ -342,7 +339,7 @@ def _check(args):
         bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
     if args.gl_block < 0:
         bad("gl-block", f"{args.gl_block}", "give 0 (per-step GL sums) or a block of >= 1 steps")
-    if args.backend in ("ffi", "pallas") and args.mode != "sampled":
+    if args.backend in backends.SAMPLED_ONLY and args.mode != "sampled":
         bad("backend", f"{args.backend} steps the sampled-data loop's plant", "use --mode sampled, or --backend native for the continuous mode")
     if not (args.nominal_mass > 0 and math.isfinite(args.nominal_mass)):
         bad("nominal-mass", f"{args.nominal_mass}", "give the controller model's body mass in kg, > 0")
@@ -362,7 +359,6 @@ def _check(args):
     if need > 0.5 * have:
         bad("duration", f"{args.duration:g} s x {args.chunk} draws per chunk needs ~{need / 2**30:.1f} GiB, more than half of "
             f"this machine's {have / 2**30:.0f} GiB", "shorten --duration or lower --chunk")
-    from .outputs import OutputError, check_folder
 
     try:
         check_folder(args.out, "--out", args.force)
@@ -372,7 +368,6 @@ def _check(args):
 
 def main(argv=None):
     args = _parse(argv)
-    from .config import ConfigError, find_config, load_gain_file
 
     try:
         _check(args)
@@ -383,21 +378,13 @@ def main(argv=None):
     except ConfigError as exc:
         print(f"marse-mc: {exc}", file=sys.stderr)
         raise SystemExit(2)
-    from .sharding import cpu_codegen_flags, use_all_cpu_cores
 
     use_all_cpu_cores()
     cpu_codegen_flags()
-    import jax
 
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-    import numpy as np
 
-    from . import params as P
-    from . import references as RF
-    from .controllers import ControlOptions, get_controller, make_gains
-    from .loop import LoopConfig
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     robot = P.etsmarse_params()
@@ -428,7 +415,6 @@ def main(argv=None):
         if summary[k] is not None and not np.all(np.isfinite(np.asarray(summary[k]["max"]))):
             print(f"marse-mc: non-finite {k} among non-diverged draws; nothing written", file=sys.stderr)
             raise SystemExit(1)
-    from .outputs import staged_folder, write_file
 
     import io
 

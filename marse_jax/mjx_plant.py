@@ -27,8 +27,8 @@ def mjx_model(params: ArmParams, timestep: float = 1e-3, integrator: str = "rk4"
     try:
         np.asarray(params.mass)
     except jax.errors.TracerArrayConversionError:
-        raise ValueError("backend='mjx' builds its model from concrete plant parameters; pass mjx_model= "
-                         "(e.g. mjx_models(batch)) to vmap over plant draws") from None
+        raise ValueError("backend='mjx' builds its model from concrete plant parameters; pass backend=backends.mjx(model) "
+                         "(e.g. a model of mjx_models(batch) under vmap) to vmap over plant draws") from None
     if integrator not in _INTEGRATORS:
         raise ValueError(f"integrator={integrator!r}; MJX backend supports {list(_INTEGRATORS)}")
     m = mujoco.MjModel.from_xml_string(to_mjcf(params, timestep=timestep, integrator=_INTEGRATORS[integrator]))

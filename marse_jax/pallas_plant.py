@@ -21,7 +21,7 @@ the kernel's own code traced on the (block,) vectors inside a second kernel (the
 recomputed in registers, then transposed; RK4's stages written out, since a loop's VJP inside a
 kernel would stack its residuals; each acceleration's adjoint by the implicit function theorem,
 :func:`_acceleration_rev`, instead of the transposed mass matrix and Cholesky factorisation; only
-the cotangents of inputs that carry a derivative, by symbolic zeros) -- or, with ``ADJOINT = "xla"``,
+the cotangents of inputs that carry a derivative, by symbolic zeros) -- or, with ``adjoint="xla"``,
 the VJP of the XLA form (on a GPU hundreds of XLA kernels per step). Both give the gradients of
 :mod:`marse_jax.plant` (tested against finite differences). Compile time on an H100 grows much
 faster than the kernel (``benchmarks/kernel_compile.py``, results/bench/kernel_compile_h100.json):
@@ -55,12 +55,7 @@ from .draws import Drawn
 from .params import N_JOINTS, ArmParams
 
 ROWS = 8  # joints padded to a power of two (Triton block shapes)
-# The kernels' mass matrix, read at trace time: Newton-Euler columns (dynamics._mass_matrix_entries), the
-# form every GPU timing used. dynamics._mass_matrix_entries_crba (composite rigid body) has fewer operations
-# per thread -- configs/gpu.toml's plant-step kernel 72 kB of Triton IR against 78, its adjoint 128 against
-# 134 -- and is not yet timed on a GPU: `bash benchmarks/gpu.sh mass-matrix` times both.
-MASS_MATRIX = D._mass_matrix_entries
-BLOCK = 128  # arms per program
+BLOCK = 128  # arms per program (the default of backends.pallas)
 
 
 KINEMATIC = ("alpha", "a", "d", "theta_offset", "gravity")
@@ -212,7 +207,7 @@ def _acceleration_factored(arm: _Arm, q, v, f, smooth):
     b = D._newton_euler(links, v, None, arm.g)
     fr = _friction(arm, v, smooth)
     rhs = [(f[j] - fr[j]) - b[j] for j in range(N_JOINTS)]
-    L = D._cholesky_factor(MASS_MATRIX(links))
+    L = D._cholesky_factor(D._mass_matrix_entries(links))  # M by Newton-Euler columns
     return D._cholesky_solve_factored(L, rhs), L
 
 
@@ -391,13 +386,6 @@ def _constant_params(P, dtype):
     return ArmParams(**{k: np.asarray(P.get(k, z)).astype(dtype) for k in ArmParams._fields})
 
 
-# How the kernels' reverse mode runs: "kernel" -- the VJP of the kernel's own code, traced on the
-# (block,) vectors inside one adjoint kernel per call (the forward pass recomputed in registers,
-# then transposed); "xla" -- the VJP of the XLA form (marse_jax.plant / dynamics): on a GPU
-# hundreds of XLA kernels per step. Read at call time (benchmarks set it to compare).
-ADJOINT = "kernel"
-
-
 def _adjoint(fn, n_in: int, mask=None):
     """(inputs, the outputs' cotangents) -> the cotangents of the inputs that ``mask`` marks (default
     all), for ``fn`` on lists of vectors: the others are held constant, so no code computes theirs."""
@@ -505,24 +493,27 @@ def _prepare(*xs):
 
 
 def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_smooth=0.0, *, block=BLOCK, interpret=None,
-         adjoint=None):
+         adjoint="kernel"):
     """:func:`marse_jax.plant.step` (same arguments, same result to rounding) as one Pallas kernel.
     ``h``, ``method`` and ``friction_smooth`` must be Python numbers (compiled in), as must the
     kinematic parameters; masses, inertias and friction may be traced (see the module docstring).
-    ``adjoint``: how reverse mode runs (default ADJOINT: "kernel" or "xla")."""
+    ``adjoint``: how reverse mode runs -- "kernel": the VJP of the kernel's own code, traced on the
+    (block,) vectors inside one adjoint kernel per call (the forward pass recomputed in registers,
+    then transposed); "xla": the VJP of the XLA form (marse_jax.plant / dynamics), on a GPU hundreds
+    of XLA kernels per step."""
     if method not in plant.METHODS:
         raise ValueError(f"step: method={method!r} is not one of {plant.METHODS}")
     key, kin, fam, rows = _sources(params, DYNAMIC, jnp.result_type(q, qd, tau), friction=True)
     q, qd, tau, external, *rows = _prepare(q, qd, tau, external, *rows)
-    op = _step_op(key, kin, fam, float(h), method, float(friction_smooth), int(block), _interpret(interpret), adjoint or ADJOINT)
+    op = _step_op(key, kin, fam, float(h), method, float(friction_smooth), int(block), _interpret(interpret), adjoint)
     return op(q, qd, tau - external, *rows)
 
 
-def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=None, adjoint=None):
+def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=None, adjoint="kernel"):
     """:func:`marse_jax.dynamics.inverse_dynamics` (tau = M qdd + C qd + G, eq 2) as one Pallas kernel."""
     key, kin, fam, rows = _sources(params, ("mass", "com", "inertia"), jnp.result_type(q, qd, qdd), friction=False)
     q, qd, qdd, *rows = _prepare(q, qd, qdd, *rows)
-    return _id_op(key, kin, fam, int(block), _interpret(interpret), adjoint or ADJOINT)(q, qd, qdd, *rows)
+    return _id_op(key, kin, fam, int(block), _interpret(interpret), adjoint)(q, qd, qdd, *rows)
 
 
 def _sources(params, dynamic, dt, friction):

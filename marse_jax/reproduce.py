@@ -50,21 +50,17 @@ def run_mode(mode: str, duration: float, log=print, backend="native"):
     ref = RF.sine()
     trajs, entries = {}, {}
 
-    def mjx_model(cfg):
-        from marse_jax.mjx_plant import mjx_model as build
-
-        return build(plant, cfg.h / cfg.substeps if cfg.mode == "sampled" else cfg.h, cfg.integrator)
-
     # One compiled rollout per controller for both cases: the disturbance level is a traced scale
     # of E(t) = sigma * randn (eq 38), 0 for the undisturbed case (E = 0 exactly: the same numbers
     # as a loop compiled without the disturbance).
     sigma_max = max(s for _, s in CASES)
     cfg = mj.LoopConfig(mode=mode, h=1e-3 if mode == "continuous" else 1.0 / CONTROL_RATE_HZ,
                         substeps=PLANT_SUBSTEPS, disturbance_sigma=sigma_max)
+    # the backend chosen once (by name, MJX's model is built from the concrete plant here, outside the jit)
+    be = mj.backends.get(backend, plant, cfg.h / cfg.substeps if cfg.mode == "sampled" else cfg.h, cfg.integrator)
     for name in CONTROLLER_NAMES:
         ctrl = mj.get_controller(name)
-        f = jax.jit(lambda pl, nom, g, key, scale: mj.rollout(pl, nom, ctrl, g, ref, duration, key, cfg=cfg, backend=backend,
-                                                             mjx_model=mjx_model(cfg) if backend == "mjx" else None,
+        f = jax.jit(lambda pl, nom, g, key, scale: mj.rollout(pl, nom, ctrl, g, ref, duration, key, cfg=cfg, backend=be,
                                                              disturbance_scale=scale))
         for case, sigma in CASES:
             t0 = time.perf_counter()

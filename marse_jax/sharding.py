@@ -28,7 +28,7 @@ def use_all_cpu_cores(n: int | None = None) -> None:
 # reverse-mode transposes) into loop fusions that recompute shared subexpressions: measured on one
 # core, float64, benchmarks/grad.py at 1 s: value_and_grad 0.66 s with them, 0.35 s without;
 # one Euler plant step's VJP 282 us vs 23 us; the closed-loop forward step 16.2 us vs 13.3 us.
-# NOTES section 6 saw the same for MJX. A process-wide XLA setting, so it is set by the commands
+# MJX's programs show the same. A process-wide XLA setting, so it is set by the commands
 # (CLIs, benchmarks, the test suite), never when the library is imported.
 CPU_CODEGEN_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 

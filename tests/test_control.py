@@ -9,6 +9,7 @@ from scipy.special import binom
 import marse_jax as mj
 from marse_jax import controllers as C
 from marse_jax import references as RF
+from marse_jax import gradients as G
 from marse_jax import loop as R
 from marse_jax.metrics import compute_metrics
 
@@ -247,7 +248,7 @@ def test_gl_blocks_rollout_equals_per_step_sums(mode):
     key = jax.random.PRNGKey(3)
 
     def run(b, ck, frac, grad):
-        cfg = R.LoopConfig(mode=mode, h=1e-3, substeps=2, disturbance_sigma=0.5, checkpoint_every=ck)
+        cfg = R.LoopConfig(mode=mode, h=1e-3, substeps=2, disturbance_sigma=0.5, gradient=G.Whole(checkpoint_every=ck))
         opts = C.ControlOptions(memory_s=0.1, gl_block=b, fractional=frac, share_mu=False, sign="tanh")
         # (the sampled mode on the compiled plant: what is tested is the controller's GL form, and
         # XLA:CPU compiles the native loop's gradient for a minute)
@@ -328,7 +329,7 @@ def test_unrolled_loop_equals_rolled():
 
 
 def test_gradient_window_is_the_sum_of_the_windows_gradients_from_held_states():
-    """LoopConfig.grad_window (truncated backpropagation) against its definition, with a memoryless
+    """gradients.Windows (truncated backpropagation) against its definition, with a memoryless
     controller (classical SMC: the plant state is the loop's only state): the gradient of a cost
     summed over two windows equals the first window's rollout's gradient plus that of a second
     rollout started at the first's final state (concrete: held), on the reference shifted by one
@@ -339,7 +340,7 @@ def test_gradient_window_is_the_sum_of_the_windows_gradients_from_held_states():
     opts = C.ControlOptions(sign="tanh", phi=0.05)
     ref = RF.hand_to_mouth()
     W, h = 40, 1e-3
-    cfg = lambda w: R.LoopConfig(mode="sampled", h=h, substeps=1, integrator="euler", grad_window=w)
+    cfg = lambda w: R.LoopConfig(mode="sampled", h=h, substeps=1, integrator="euler", gradient=G.Windows(w) if w else G.Whole())
     # (the compiled plant, backend "ffi": XLA:CPU compiles the native loop's four gradients for minutes)
     run = lambda g, w, T=2 * W * h, r=ref, q0=None, v0=None: R.rollout(plant, p, C.SMC, g, r, T, None, cfg=cfg(w), options=opts,
                                                                       q0=ref(0.0)[0] if q0 is None else q0, qd0=v0, backend="ffi")
@@ -356,12 +357,14 @@ def test_gradient_window_is_the_sum_of_the_windows_gradients_from_held_states():
     for f in ("lam", "ks"):
         np.testing.assert_allclose(getattr(got, f), getattr(want, f), rtol=1e-9, atol=1e-12, err_msg=f"d/d{f}")
         assert np.max(np.abs(getattr(full, f) - getattr(want, f))) > 1e-3 * np.max(np.abs(getattr(want, f))), f
-    with pytest.raises(ValueError, match="grad_window"):
-        R.LoopConfig(grad_window=-1).validate()
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        R.LoopConfig(gradient=G.Windows(-1)).validate()
+    with pytest.raises(ValueError, match="gradient = "):
+        R.LoopConfig(gradient=40).validate()
 
 
 def test_parallel_windows_equal_the_windows_one_after_the_other():
-    """LoopConfig.parallel_windows (the windows run side by side from states of a forward pass
+    """gradients.Windows(parallel=True) (the windows run side by side from states of a forward pass
     without derivatives) against the windows run in sequence: the same trajectory and the same
     truncated gradient, for NCFPIDSMC (GL history, integral, blocks of the GL sums and of the
     checkpoints, a disturbance, drawn plant), and the same divergence report at the paper's gains."""
@@ -373,7 +376,7 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
     # (divergence by the state's magnitude only, |q| > 100 rad: so that the diverging case below leaves
     # the bounds in the second window, not at the first fast swing)
     cfg = lambda par: R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
-                                   checkpoint_every=32, grad_window=64, parallel_windows=par, qd_bound=1e4, e_bound=1e3)
+                                   gradient=G.Windows(64, checkpoint_every=32, parallel=par), qd_bound=1e4, e_bound=1e3)
     g0 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), C.make_gains(kp=20.0, ki=2.0, kd=1.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05))
     run = lambda g, par, T=0.2: R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, T, jax.random.PRNGKey(3), cfg=cfg(par),
                                           options=opts, q0=ref(0.0)[0], backend="ffi")
@@ -385,8 +388,7 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
     seq, par = run(g0, False), run(g0, True)
     # The two are the same operations in differently shaped programs, which XLA may compile to
     # differently rounded code: 1-ulp differences that the closed loop amplifies. On an AMD EPYC
-    # (this project's CI-like machine, 2026-12-16) u parted by 5.9e-12 N m of 15 at step 131, the
-    # same with the code of fc4c057 (the bound was atol 1e-12 on the machine before); any real
+    # u parted by 5.9e-12 N m of 15 at step 131 (atol 1e-12 held on another host); any real
     # fault in the windows' forward pass parts them by orders of magnitude more.
     for f in ("q", "qd", "e", "u", "s"):
         a, b = np.asarray(getattr(par, f)), np.asarray(getattr(seq, f))
@@ -404,7 +406,7 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
     assert bool(bad_s.diverged) and float(bad_s.diverged_time) > 0.064, float(bad_s.diverged_time)
     assert float(bad_p.diverged_time) == float(bad_s.diverged_time) and int(bad_p.diverged_joint) == int(bad_s.diverged_joint)
     # A diverging loop amplifies the 1-ulp differences above ~10x per 1.7 steps at the end: on an AMD
-    # EPYC with AVX2 (2026-12-17) 1e-12 of |q| at step 60, 3e-5 at step 72, the last before the
+    # EPYC with AVX2 1e-12 of |q| at step 60, 3e-5 at step 72, the last before the
     # divergence, and 1.4e-3 in the state frozen at step 73. So the trajectories are compared up to the
     # divergence, not in the frozen state, whose difference depends on the host's rounding.
     k = int(round(float(bad_s.diverged_time) / 1e-3))
@@ -413,7 +415,7 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
 
 
 def test_window_sample_is_the_picked_windows_gradients_scaled():
-    """LoopConfig.window_sample = m: the backward pass differentiates m of the nw parallel windows,
+    """gradients.Windows(sample=m): the backward pass differentiates m of the nw parallel windows,
     drawn from the rollout's key, and scales them by nw / m. Against its definition: the same as
     (nw / m) times the sum, over the picked windows, of the exact truncated gradient of the cost
     restricted to each window's steps (which, summed over all windows, is the whole truncated
@@ -428,7 +430,7 @@ def test_window_sample_is_the_picked_windows_gradients_scaled():
 
     def J(g, key, mask, sample):
         cfg = R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
-                           checkpoint_every=16, grad_window=W, parallel_windows=True, window_sample=sample)
+                           gradient=G.Windows(W, checkpoint_every=16, parallel=True, sample=sample))
         tr = R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, nw * W * 1e-3, key, cfg=cfg, options=opts, q0=ref(0.0)[0], backend="ffi")
         return jnp.sum(mask[:, None] * (tr.e ** 2 + 1e-6 * tr.u ** 2))
 
@@ -441,15 +443,15 @@ def test_window_sample_is_the_picked_windows_gradients_scaled():
         v_all, _ = vg(g0, key, ones, 0)
         v, got = vg(g0, key, ones, m)
         assert float(v) == pytest.approx(float(v_all), rel=1e-13)  # the same forward pass (two programs: to rounding)
-        picked = np.asarray(jax.random.permutation(jax.random.fold_in(key, R.WINDOW_SALT), nw)[:m])
+        picked = np.asarray(jax.random.permutation(jax.random.fold_in(key, G.WINDOW_SALT), nw)[:m])
         assert len(set(picked.tolist())) == m
         want = jax.tree.map(lambda *x: nw / m * sum(x[i] for i in picked), *per)
         for f in ("kp", "ki", "kd", "mu", "alpha", "lam", "ks"):
             a, b = np.asarray(getattr(got, f)), np.asarray(getattr(want, f))
             assert np.max(np.abs(b)) > 0, f
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.max(np.abs(b)), err_msg=f"d/d{f}, seed {seed}")
-    for bad in (R.LoopConfig(window_sample=-1), R.LoopConfig(window_sample=2, grad_window=W)):
-        with pytest.raises(ValueError, match="window_sample"):
+    for bad in (R.LoopConfig(gradient=G.Windows(W, parallel=True, sample=-1)), R.LoopConfig(gradient=G.Windows(W, sample=2))):
+        with pytest.raises(ValueError, match="sample must be"):
             bad.validate()
 
 
@@ -467,7 +469,7 @@ def test_parallel_windows_on_the_pallas_kernels_equal_the_compiled_plant_in_sequ
 
     def J(g, par, backend):
         cfg = R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
-                           checkpoint_every=32, grad_window=32, parallel_windows=par)
+                           gradient=G.Windows(32, checkpoint_every=32, parallel=par))
         tr = R.rollout(plant, nominal, C.NCFPIDSMC, g, ref, 0.064, jax.random.PRNGKey(3), cfg=cfg, options=opts,
                        q0=ref(0.0)[0], backend=backend)
         return jnp.sum(tr.e ** 2) + 1e-6 * jnp.sum(tr.u ** 2)

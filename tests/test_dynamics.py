@@ -71,19 +71,6 @@ def test_mass_matrix_symmetric_positive_definite(with_person):
     assert eig_min > 1e-6, f"M(q) not positive definite: smallest eigenvalue {eig_min:.3e}"
 
 
-def test_composite_rigid_body_mass_matrix_equals_newton_euler_columns():
-    """M by the composite-rigid-body algorithm (the Pallas kernels' form) against M built column by
-    column as Newton-Euler torques of unit accelerations (mass_matrix's form, itself held to MuJoCo
-    above), with the person's arm, at states over the whole joint range."""
-    from marse_jax import dynamics as D
-
-    p = _params(True)
-    qs, _ = _states(50, seed=4)
-    crba = jax.jit(jax.vmap(lambda q: D._stack_matrix(D._mass_matrix_entries_crba(D._links(p, q)))))(qs)
-    ne = jax.jit(jax.vmap(lambda q: D._stack_matrix(D._mass_matrix_entries(D._links(p, q)))))(qs)
-    np.testing.assert_allclose(crba, ne, rtol=0, atol=1e-13 * np.abs(np.asarray(ne)).max())
-
-
 def _mass_matrix_derivatives(p, qs, h=1e-3):
     """dM[n, i, j, k] = dM_ij / dq_k at each qs[n], by the fourth-order central difference (error
     ~h^4 |M^(5)| + eps / h, ~1e-12 here): one vmapped program of M, not its compiled derivative

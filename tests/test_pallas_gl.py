@@ -78,8 +78,8 @@ def test_mulsum_lowers_for_a_gpu(monkeypatch):
 def test_gl_flush_option():
     """"auto" takes the kernel for the GPU backends when the block is a power of 2 (Triton tiles)."""
     o = mj.ControlOptions(gl_block=64)
-    assert o.resolved("pallas").gl_flush == "pallas"
-    assert o.resolved("native").gl_flush == "xla" and o.resolved("ffi").gl_flush == "xla"
+    assert o.resolved(mj.backends.pallas().gl_flush).gl_flush == "pallas"
+    assert o.resolved(mj.backends.NATIVE.gl_flush).gl_flush == "xla" and o.resolved(mj.backends.FFI.gl_flush).gl_flush == "xla"
     assert mj.ControlOptions(gl_block=48).resolved("pallas").gl_flush == "xla"
     assert mj.ControlOptions(gl_block=0).resolved("pallas").gl_flush == "xla"
     assert mj.ControlOptions(gl_block=64, gl_flush="xla").resolved("pallas").gl_flush == "xla"

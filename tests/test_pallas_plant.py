@@ -99,18 +99,17 @@ def test_equals_the_xla_step(method, smooth, monkeypatch):
 # kernel being held to the XLA step (test_equals_the_xla_step) whose VJP is autodiff of plant.step
 @pytest.mark.parametrize("method, adjoint", [("euler", "kernel"), pytest.param("rk4", "xla", marks=pytest.mark.slow),
                                              pytest.param("rk4", "kernel", marks=pytest.mark.slow)])
-def test_gradient_matches_finite_differences(method, adjoint, monkeypatch):
-    """Reverse mode -- the adjoint kernel (pallas_plant.ADJOINT = "kernel": the VJP of the kernel's
+def test_gradient_matches_finite_differences(method, adjoint):
+    """Reverse mode -- the adjoint kernel (adjoint="kernel": the VJP of the kernel's
     code as one kernel) or the XLA form's VJP -- against central differences of the kernel itself,
     with respect to q, qd, tau, the disturbance and (traced: kernel operands) the masses and viscous
     friction; and the inverse dynamics kernel's, w.r.t. q, qd, qdd, masses."""
-    monkeypatch.setattr(pallas_plant, "ADJOINT", adjoint)
     p = _params()
     rng = np.random.default_rng(2)
     q, v, t, e = (jnp.asarray(rng.normal(size=7)) for _ in range(4))
     w = jnp.asarray(rng.normal(size=(2, 7)))
     loss = jax.jit(lambda *a: sum(jnp.dot(w[i], x) for i, x in enumerate(
-        pallas_plant.step(p._replace(mass=a[4], friction_viscous=a[5]), a[0], a[1], a[2], 1e-2, method, a[3], 0.05))))
+        pallas_plant.step(p._replace(mass=a[4], friction_viscous=a[5]), a[0], a[1], a[2], 1e-2, method, a[3], 0.05, adjoint=adjoint))))
     args = (q, v, t, e, p.mass, p.friction_viscous)
     full = assert_grad_matches_fd(loss, args, (0, 1, 2, 3, 4, 5))
     # traced parameters that carry no derivative (tuning's plant draws): the adjoint kernel then
@@ -119,7 +118,7 @@ def test_gradient_matches_finite_differences(method, adjoint, monkeypatch):
     for a, b in zip(part, full):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
     if method == "euler" or adjoint == "xla":
-        tau = jax.jit(lambda a, b, c, m: jnp.dot(w[0], pallas_plant.inverse_dynamics(p._replace(mass=m), a, b, c)))
+        tau = jax.jit(lambda a, b, c, m: jnp.dot(w[0], pallas_plant.inverse_dynamics(p._replace(mass=m), a, b, c, adjoint=adjoint)))
         assert_grad_matches_fd(tau, (q, v, t, p.mass), (0, 1, 2, 3))
 
 
@@ -197,7 +196,7 @@ def test_kernels_lower_for_a_gpu(monkeypatch):
             plants = jax.vmap(lambda s: p._replace(mass=p.mass * s))(jnp.linspace(0.8, 1.2, 256, dtype=jnp.float32))
             text = jax.jit(drawn).trace(plants, keys).lower(lowering_platforms=("cuda",)).as_text()
             assert text.count("triton") >= 2, f"{integ}, traced parameters: expected the two kernels"
-        # reverse mode: the adjoint kernels (pallas_plant.ADJOINT = "kernel") lower too -- per step the
+        # reverse mode: the adjoint kernels (adjoint="kernel") lower too -- per step the
         # step's and the inverse dynamics' forward and adjoint kernels, per block the flush's sum
         loss = lambda g: jnp.mean(jax.vmap(lambda k: mj.rollout(p, p, ctrl, g, ref, 0.032, k, cfg=cfg, options=opts, backend="pallas").e ** 2)(keys))
         text = jax.jit(jax.grad(loss)).trace(g).lower(lowering_platforms=("cuda",)).as_text()

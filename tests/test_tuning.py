@@ -1,7 +1,6 @@
 """The tuner: its gradient against finite differences, recovery of known-optimal gains on a toy
 plant (closed-form LQR), step rejection, and resumption giving the uninterrupted result."""
 import os
-import sys
 import types
 
 import jax
@@ -270,7 +269,7 @@ f1 = jax.jit(lambda th: loss(th, one))
 flat, unflat = ravel_pytree(theta)
 d = jax.random.normal(jax.random.PRNGKey(1), flat.shape)  # a random direction in every tuned parameter
 h = 1e-5
-print(json.dumps({"devices": jax.device_count(), "backend": sc.backend, "v4": float(v), "f4": float(f4(theta)),
+print(json.dumps({"devices": jax.device_count(), "backend": sc.backend.name, "v4": float(v), "f4": float(f4(theta)),
                   "f1": float(f1(theta)), "dg": float(ravel_pytree(g)[0] @ d), "gmax": float(jnp.abs(ravel_pytree(g)[0]).max()),
                   "fd": float((f4(unflat(flat + h * d)) - f4(unflat(flat - h * d))) / (2 * h))}))
 """
@@ -388,11 +387,23 @@ def test_float32_costs_equal_float64_to_rounding():
 @pytest.mark.slow  # ~2 min: two value_and_grad compiles
 def test_float32_loss_and_gradient_equal_float64_to_rounding():
     """The same comparison for the tuning loss's value_and_grad (tanh sign, two draws): the float32
-    gradient must point where the float64 one does; benchmarks/precision.py gives it at 3 and 10 s."""
-    sys.path.insert(0, ROOT)  # benchmarks/ beside tests/
-    from benchmarks.precision import compare
-
-    r = compare(0.3, 2, {"integrator": "euler", "substeps": 1, "gl_block": 64, "backend": "native"})
-    assert r["loss_rel"] < 1e-3 and r["cost_rel_max"] < 3e-3, r
-    assert r["grad_rel"] < 1e-2 and r["grad_cos"] > 0.9999, r
-    assert all(v < 3e-2 for v in r["block_rel"].values()), r["block_rel"]
+    gradient must point where the float64 one does, gain by gain (benchmarks/precision.py gives it
+    at 3 and 10 s)."""
+    _, table = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))
+    out = {}
+    for dt in ("float64", "float32"):
+        cfg = C.validate_tuning({"scenario": {"duration": 0.3, "integrator": "euler", "substeps": 1, "gl_block": 64, "unroll": 1,
+                                              "backend": "native", "dtype": dt}, "train": {"seeds": 2, "grad_window_s": 0.0}})
+        sc = L.make_scenario(cfg)
+        base = mj.make_gains(dtype=jnp.dtype(dt), **table)
+        theta = L.to_theta(base, cfg["train"]["tune"], cfg["train"]["per_joint"])
+        plants, keys, _ = L.draw(jax.random.PRNGKey(0), 2, sc)
+        vg = jax.jit(lambda th: jax.value_and_grad(L.batch_loss, has_aux=True)(th, base, plants, keys, jnp.asarray(0.1, dt), sc))
+        (loss, (costs, _)), grad = vg(theta)
+        out[dt] = float(loss), np.asarray(costs, np.float64), {k: np.asarray(v, np.float64).ravel() for k, v in grad.items()}
+    (l64, c64, g64), (l32, c32, g32) = out["float64"], out["float32"]
+    a, b = (np.concatenate([g[k] for k in sorted(g64)]) for g in (g64, g32))
+    assert abs(l32 - l64) / abs(l64) < 1e-3 and np.max(np.abs(c32 - c64) / np.abs(c64)) < 3e-3, (l32, l64, c32, c64)
+    assert np.linalg.norm(a - b) / np.linalg.norm(a) < 1e-2 and a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.9999
+    rel = {k: float(np.linalg.norm(g32[k] - g64[k]) / np.linalg.norm(g64[k])) for k in g64}
+    assert all(v < 3e-2 for v in rel.values()), rel

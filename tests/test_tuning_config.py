@@ -102,6 +102,7 @@ def test_gain_file_round_trip(tmp_path):
 def test_scenario_keys_reach_the_rollout():
     """scenario.integrator, gl_block and unroll set the loop and the controller's options (the
     report's continuous-mode evaluation keeps its own implicit step)."""
+    from marse_jax import gradients as G
     from tuning import loss as L
 
     cfg = C.validate_tuning({"scenario": {"integrator": "rk4", "gl_block": 16, "unroll": 2}})
@@ -117,11 +118,11 @@ def test_scenario_keys_reach_the_rollout():
     assert sc.robot.mass.dtype == sc.nominal.mass.dtype == "float32"
     assert L.draw(jax.random.PRNGKey(0), 2, sc)[0].mass.dtype == "float32"
     assert L.make_scenario(cfg, mode="continuous", dtype="float64").robot.mass.dtype == "float64"  # the held-out evaluation
-    assert L.make_scenario(C.validate_tuning({"train": {"grad_window_s": 0.5}})).loop.grad_window == 500  # steps at 1 kHz
-    assert L.make_scenario(C.validate_tuning({})).loop.grad_window == 1000
-    assert L.make_scenario(C.validate_tuning({"train": {"grad_window_s": 0}})).loop.grad_window == 0
-    assert L.make_scenario(C.validate_tuning({"train": {"parallel_windows": True}})).loop.parallel_windows
-    assert not L.make_scenario(C.validate_tuning({})).loop.parallel_windows
+    grad = lambda train: L.make_scenario(C.validate_tuning({"train": train})).loop.gradient
+    assert grad({"grad_window_s": 0.5}) == G.Windows(500, 128)  # steps at 1 kHz, checkpoint_every's default
+    assert grad({}) == G.Windows(1000, 128)
+    assert grad({"grad_window_s": 0, "checkpoint_every": 0}) == G.Whole()
+    assert grad({"parallel_windows": True, "window_sample": 3}) == G.Windows(1000, 128, True, 3)
 
 
 def test_a_plant_with_other_kinematics_is_refused():
@@ -220,7 +221,7 @@ def test_a_missing_compiler_is_one_line_of_warning(tmp_path):
     import subprocess
     import sys
 
-    code = "from tuning.loss import resolve_backend as r; print(r('auto', 'sampled'), r('auto', 'sampled'))"
+    code = "from tuning.loss import resolve_backend as r; print(r('auto', 'sampled').name, r('auto', 'sampled').name)"
     env = {**os.environ, "CXX": "no-such-compiler", "MARSE_JAX_CACHE": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

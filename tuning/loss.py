@@ -12,9 +12,7 @@ map onto (MU_LO, MU_HI) inside (0, 2).
 """
 from __future__ import annotations
 
-import functools
 import math
-import sys
 from typing import NamedTuple
 
 import jax
@@ -22,7 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import marse_jax as mj
+from marse_jax import backends
 from marse_jax import references as RF
+from marse_jax.backends import Plant
+from marse_jax.gradients import Whole, Windows
 from marse_jax.controllers import GAIN_FIELDS, MU_TUNE_RANGE, ControlOptions, Gains
 
 DIVERGED_COST = 1e3
@@ -44,7 +45,7 @@ class Scenario(NamedTuple):
     weights: tuple  # (ise, effort, chattering, workspace)
     risk_fraction: float
     q0: object = None  # initial joint angles; None: at rest on the reference's first pose
-    backend: str = "native"  # rollout backend: "native" (XLA), "ffi" (the model compiled from C++, CPU) or "pallas" (GPU kernels)
+    backend: Plant = backends.NATIVE  # the rollouts' backend (marse_jax.backends): native (XLA), ffi (C++, CPU), pallas (GPU kernels)
 
 
 def make_scenario(cfg: dict, mode: str | None = None, dtype: str | None = None) -> Scenario:
@@ -57,11 +58,12 @@ def make_scenario(cfg: dict, mode: str | None = None, dtype: str | None = None) 
     if mode == "continuous":  # the implicit mode has no saturation or backlash
         robot = robot._replace(torque_limit=jnp.full(7, jnp.inf, dt), backlash=jnp.zeros(7, dt))
     h = 1.0 / s["control_rate"]
+    window = int(round(t["grad_window_s"] * s["control_rate"]))
+    gradient = (Windows(window, t["checkpoint_every"], t["parallel_windows"], t["window_sample"]) if window
+                else Whole(t["checkpoint_every"]))
     loop = mj.LoopConfig(mode=mode, h=h, substeps=s["substeps"], disturbance_sigma=s["disturbance_sigma"],
-                         checkpoint_every=t["checkpoint_every"], integrator=s["integrator"] if mode == "sampled" else "rk4",
-                         unroll=s["unroll"], grad_window=int(round(t["grad_window_s"] * s["control_rate"])),
-                         parallel_windows=t["parallel_windows"], friction_smooth=t["friction_smooth"],
-                         window_sample=t["window_sample"])
+                         integrator=s["integrator"] if mode == "sampled" else "rk4", unroll=s["unroll"],
+                         gradient=gradient, friction_smooth=t["friction_smooth"])
     ref = RF.hand_to_mouth() if s["reference"] == "hand_to_mouth" else RF.sine()
     return Scenario(
         controller=mj.get_controller(s["controller"]), reference=ref, duration=s["duration"], loop=loop,
@@ -73,26 +75,15 @@ def make_scenario(cfg: dict, mode: str | None = None, dtype: str | None = None) 
     )
 
 
-def resolve_backend(backend: str, mode: str) -> str:
-    """The rollout backend of a scenario. "auto": the compiled model (ffi) where it runs -- the
-    sampled mode on a CPU with a C++ compiler -- else the XLA one. The two agree to rounding (tests/test_ffi_plant.py); on one CPU
-    core the compiled one makes value_and_grad of the default loss ~10x faster."""
-    if mode != "sampled":  # (a sampled-mode config evaluated in the continuous mode, as the report does)
-        return "native"
-    if backend != "auto":
-        return backend
-    from marse_jax.ffi_plant import available
-
-    ok, why = available()
-    if not ok and jax.default_backend() == "cpu":
-        _warn_once(f"marse: warning: backend 'auto' uses the XLA model, several times slower per tuning step than the compiled "
-                   f"one: {why}. Set CXX to a C++ compiler, or backend = \"native\" to silence this.")
-    return "ffi" if ok else "native"
-
-
-@functools.cache
-def _warn_once(message: str) -> None:
-    print(message, file=sys.stderr)
+def resolve_backend(backend: str, mode: str) -> Plant:
+    """The rollout backend of a scenario: the named one (:mod:`marse_jax.backends`); "auto": the
+    compiled model (ffi) where it runs -- the sampled mode on a CPU with a C++ compiler -- else the
+    XLA one. The two agree to rounding (tests/test_ffi_plant.py); on one CPU core the compiled one
+    makes value_and_grad of the default loss ~10x faster. The continuous mode (a sampled-mode
+    config evaluated in it, as the report does) runs the native one."""
+    if mode != "sampled":
+        return backends.NATIVE
+    return backends.get(backends.auto(mode) if backend == "auto" else backend)
 
 
 # ---- parametrisation ------------------------------------------------------------------------------

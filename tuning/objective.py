@@ -21,7 +21,8 @@ import numpy as np
 
 import marse_jax as mj
 from marse_jax import config as C
-from marse_jax.controllers import GAIN_KEYS
+from marse_jax.controllers import GAIN_KEYS, Controller
+from marse_jax.gradients import Whole
 from marse_jax.sharding import vmap_sharded
 from tuning import loss as L
 
@@ -48,9 +49,11 @@ def _layout(tune, per_joint):
     return [(k, size) for k in tune]
 
 
-def make_objective(config, init: dict | None = None) -> Objective:
+def make_objective(config, init: dict | None = None, controller: Controller | None = None) -> Objective:
     """The objective of a tuning config: a path, or a dict (validated here; a validated one passes
-    unchanged). ``init``: the initial gains' table (default: the config's ``train.init`` file)."""
+    unchanged). ``init``: the initial gains' table (default: the config's ``train.init`` file).
+    ``controller``: a controller value to tune instead of the one ``scenario.controller`` names
+    (a variant of it, e.g. ``NCFPIDSMC._replace(...)``, with the same gains)."""
     if isinstance(config, (str, bytes)) or hasattr(config, "__fspath__"):
         path = C.find_config(str(config))
         cfg = C.validate_tuning(C.load_toml(path))
@@ -62,6 +65,8 @@ def make_objective(config, init: dict | None = None) -> Objective:
             init = C.load_gain_file(cfg["train"]["init"])[1]
     t = cfg["train"]
     sc = L.make_scenario(cfg)
+    if controller is not None:
+        sc = sc._replace(controller=controller)
     base = mj.make_gains(dtype=jnp.dtype(cfg["scenario"]["dtype"]), **init)
     mj.validate_gains(base)
     layout = _layout(t["tune"], t["per_joint"])
@@ -86,8 +91,8 @@ def make_objective(config, init: dict | None = None) -> Objective:
     def loss(theta, key, phi=None):
         return loss_and_aux(theta, key, jnp.asarray(phi_end if phi is None else phi))[0]
 
-    sc64 = L.make_scenario(cfg, dtype="float64")  # held-out rollouts in float64 whatever the training dtype
-    sc64 = sc64._replace(loop=sc64.loop._replace(checkpoint_every=0))
+    sc64 = L.make_scenario(cfg, dtype="float64")._replace(controller=sc.controller)  # held-out rollouts in float64 whatever the training dtype
+    sc64 = sc64._replace(loop=sc64.loop._replace(gradient=Whole()))  # forward only: no checkpoints
     base64 = mj.make_gains(dtype=jnp.float64, **init)
 
     @jax.jit(static_argnums=2)

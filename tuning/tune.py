@@ -26,6 +26,22 @@ import os
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import NamedSharding, PartitionSpec
+
+import marse_jax as mj
+from marse_jax.config import ConfigError, atomic_write, find_config, gain_file_text, load_gain_file, load_toml, validate_tuning
+from marse_jax.controllers import MU_TUNE_RANGE
+from marse_jax.gradients import Whole
+from marse_jax.loop import gradient_windows
+from marse_jax.outputs import OutputError, check_file
+from marse_jax.sharding import batch_mesh, cpu_codegen_flags, use_all_cpu_cores, vmap_sharded
+from tuning import loss as L
+from tuning.objective import HELDOUT_FOLD, as_table, make_objective
+
 
 def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -58,8 +74,6 @@ def output_paths(out: str) -> list:
 
 
 def load_config(args):
-    from marse_jax.config import ConfigError, find_config, load_gain_file, load_toml, validate_tuning
-
     cfg = load_toml(args.config)
     for sec, key, val in (("train", "steps", args.steps), ("train", "seeds", args.seeds), ("scenario", "duration", args.duration),
                           ("scenario", "dtype", args.dtype), ("train", "grad_window_s", args.grad_window),
@@ -70,9 +84,7 @@ def load_config(args):
     cfg = validate_tuning(cfg)
     init = find_config(cfg["train"]["init"], beside=find_config(args.config))
     name, table = load_gain_file(init)
-    import numpy as np
 
-    from marse_jax.controllers import MU_TUNE_RANGE
 
     lo, hi = MU_TUNE_RANGE
     if "mu" in cfg["train"]["tune"] and any(not lo < float(x) < hi for x in np.ravel(table["mu"])):
@@ -81,7 +93,6 @@ def load_config(args):
     if name != cfg["scenario"]["controller"]:
         raise ConfigError(f"config key 'train.init': {init} holds gains of {name}, the scenario tunes "
                           f"{cfg['scenario']['controller']}; give a gain file of that controller")
-    from marse_jax.outputs import OutputError, check_file
 
     try:
         for i, path in enumerate(output_paths(args.out)):
@@ -100,11 +111,7 @@ class Tuner:
     plant) runs through the same optimiser, schedule, annealing and step rejection."""
 
     def __init__(self, cfg, objective):
-        import jax
-        import jax.numpy as jnp
-        import optax
-
-        self.cfg, self.jax, self.jnp, self.objective = cfg, jax, jnp, objective
+        self.cfg, self.objective = cfg, objective
         t = cfg["train"]
         self.theta0 = objective.theta0
         self.steps = t["steps"]
@@ -113,9 +120,7 @@ class Tuner:
         self.key = jax.random.PRNGKey(t["seed"])
         value_and_grad = jax.value_and_grad(objective.loss_and_aux, has_aux=True)
         self._vg = jax.jit(value_and_grad)  # the gradient alone (benchmarks time it apart from the step)
-        from jax.sharding import NamedSharding, PartitionSpec
 
-        from marse_jax.sharding import batch_mesh
 
         self._replicated = NamedSharding(batch_mesh(), PartitionSpec())
 
@@ -135,11 +140,10 @@ class Tuner:
         self._train = jax.jit(train_step)
 
     def _args(self, state):
-        jnp = self.jnp
         k = state["step"]
         # One placement for theta at every step (replicated over the devices): the first theta and
         # the step's outputs would otherwise differ in sharding, and each change recompiles.
-        theta, opt = self.jax.device_put((state["theta"], state["opt"]), self._replicated)
+        theta, opt = jax.device_put((state["theta"], state["opt"]), self._replicated)
         return theta, opt, jnp.asarray(k, jnp.uint32), jnp.asarray(self.phi(k)), jnp.asarray(state["lr_scale"])
 
     def compile(self, state) -> int:
@@ -151,7 +155,7 @@ class Tuner:
         if m is None:
             return 0
         per_device = m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes
-        return per_device * (self.jax.local_device_count() if self.jax.default_backend() == "cpu" else 1)
+        return per_device * (jax.local_device_count() if jax.default_backend() == "cpu" else 1)
 
     def phi(self, step):
         t = self.cfg["train"]
@@ -165,7 +169,7 @@ class Tuner:
     def step(self, state):
         k = state["step"]
         theta, opt, out = self._train(*self._args(state))
-        loss, gnorm, ndiv, ok = self.jax.device_get(out)  # the one wait for the device per step
+        loss, gnorm, ndiv, ok = jax.device_get(out)  # the one wait for the device per step
         ok = bool(ok)
         rec = {"step": k, "loss": float(loss), "grad_norm": float(gnorm), "diverged": int(ndiv), "accepted": ok,
                "phi": self.phi(k)}
@@ -183,11 +187,6 @@ class Tuner:
 
 
 def save_checkpoint(path, tuner, state, fingerprint):
-    import jax
-    import numpy as np
-
-    from marse_jax.config import atomic_write
-
     leaves = jax.tree.leaves((state["theta"], state["opt"]))
     buf = io.BytesIO()
     np.savez(buf, *[np.asarray(x) for x in leaves],
@@ -197,12 +196,6 @@ def save_checkpoint(path, tuner, state, fingerprint):
 
 
 def load_checkpoint(path, tuner, fingerprint):
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from marse_jax.config import ConfigError
-
     if not os.path.exists(path):
         raise ConfigError(f"--resume: no checkpoint {path!r}; run without --resume first")
     template = tuner.init_state()
@@ -226,16 +219,10 @@ def load_checkpoint(path, tuner, fingerprint):
 def make_evaluator(cfg, n_seeds, mode):
     """A compiled function gains -> held-out metrics (seeds never used in training), exact sign.
     Built once per mode; every candidate's gains go through the same compiled rollout."""
-    import jax
-    import numpy as np
 
-    import marse_jax as mj
-    from marse_jax.sharding import vmap_sharded
-    from tuning import loss as L
 
     sc = L.make_scenario(cfg, mode=mode, dtype="float64")  # float64 whatever the training dtype
-    sc = sc._replace(loop=sc.loop._replace(checkpoint_every=0))
-    from tuning.objective import HELDOUT_FOLD
+    sc = sc._replace(loop=sc.loop._replace(gradient=Whole()))  # forward only: no checkpoints
 
     key = jax.random.fold_in(jax.random.PRNGKey(cfg["train"]["seed"]), HELDOUT_FOLD)  # the objective's held-out draws
     plants, keys, _ = L.draw(key, n_seeds, sc)
@@ -268,9 +255,6 @@ def make_evaluator(cfg, n_seeds, mode):
 
 
 def write_outputs(args, cfg, tuner, state, evals, timing):
-    from marse_jax.config import atomic_write, gain_file_text
-    from tuning.objective import as_table
-
     stem = args.out[: -len(".toml")]
     table = as_table(tuner.gains(state))
     hist = state["history"]
@@ -324,16 +308,12 @@ def window_count(cfg):
     """The number of gradient windows of a training rollout (what train.window_sample picks among):
     windows are rounded up to whole checkpoint blocks, so a short horizon may have fewer than the
     config implies."""
-    from marse_jax.loop import gradient_windows
-    from tuning import loss as L
 
     sc = L.make_scenario(cfg)
     return gradient_windows(sc.loop, sc.options, sc.controller, sc.duration)
 
 
 def report_markdown(cfg, hist, evals, timing, args):
-    import numpy as np
-
     def fmt(v):
         return "[" + ", ".join(f"{x:.3g}" for x in v) + "]"
 
@@ -416,30 +396,24 @@ def _train_one(tuner, state, timing, done_at_start):
 
 def main(argv=None):
     args = _parse(argv)
-    from marse_jax.sharding import cpu_codegen_flags, use_all_cpu_cores
 
     use_all_cpu_cores()  # before JAX starts: one host device per core, the batch is split over them
     cpu_codegen_flags()
-    from marse_jax.config import ConfigError
 
     try:
         cfg, init_table = load_config(args)
     except ConfigError as exc:
         print(f"marse-tune: {exc}", file=sys.stderr)
         raise SystemExit(2)
-    import jax
 
     jax.config.update("jax_enable_x64", True)
-    import numpy as np
 
-    import marse_jax as mj
 
     # a checkpoint belongs to this config and these initial gains (their content, not their file name)
     fingerprint = json.dumps({"config": cfg, "init": {k: np.asarray(v).tolist() for k, v in init_table.items()}},
                              sort_keys=True, default=str)
     ckpt = args.out + ".ckpt.npz"
     t_start = time.perf_counter()
-    from tuning.objective import make_objective
 
     tuner = Tuner(cfg, make_objective(cfg, init=init_table))
     try:

@@ -1,14 +1,9 @@
-"""The benchmark helpers that read compiled programs (benchmarks/kernels.py, hlo_copies.py)."""
-import os
-import sys
-
+"""marse_jax.hlo: reading compiled programs (the loops, copies and launch sites the benchmarks count)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from benchmarks.kernels import census  # noqa: E402
+from marse_jax.hlo import census, computations, copies, launch_counts, traffic
 
 
 def test_census_finds_each_scan_and_its_trip_count():
@@ -37,8 +32,6 @@ def test_census_finds_each_scan_and_its_trip_count():
 def test_traffic_counts_result_and_operand_bytes():
     """A loop body of known shapes: an elementwise op on a (100, 8) float32 carry reads 3200 B and
     writes 3200 B per iteration; the bookkeeping ops (get-tuple-element, tuple) count nothing."""
-    from benchmarks.kernels import computations, traffic
-
     def f(x):
         return jax.lax.fori_loop(0, 3, lambda i, c: jnp.sin(c) * 2.0, x)
 
@@ -53,11 +46,9 @@ def test_traffic_counts_result_and_operand_bytes():
 
 
 def test_triton_launch_counts_follow_the_call_graph():
-    """benchmarks/triton_ir.py's launch count on a hand-written module: a kernel in a function
+    """launch_counts on a hand-written module: a kernel in a function
     called twice from a helper that main calls three times runs 6 times per evaluation; one in main
     once; one in a function nobody calls counts once (an entry)."""
-    from benchmarks.triton_ir import _launch_counts
-
     tri = '  %0 = stablehlo.custom_call @__gpu$xla.gpu.triton(%arg0) {backend_config = ""}\n'
     text = ("module @m {\n"
             "  func.func public @main(%arg0: tensor<8xf64>) {\n" + tri +
@@ -69,17 +60,15 @@ def test_triton_launch_counts_follow_the_call_graph():
             "    %1 = call @launch(%0) : (tensor<8xf64>) -> tensor<8xf64>\n  }\n"
             "  func.func private @launch(%arg0: tensor<8xf64>) {\n" + tri + "  }\n"
             "  func.func private @orphan(%arg0: tensor<8xf64>) {\n" + tri + "  }\n}\n")
-    assert _launch_counts(text) == [1, 6, 1]
+    assert launch_counts(text) == [1, 6, 1]
 
 
 def test_copies_finds_the_history_copy_that_the_law_order_removes():
-    """benchmarks/hlo_copies.py on the sampled loop (NCFPIDSMC, GL blocks of 16, 2 rollouts of 64
+    """copies on the sampled loop (NCFPIDSMC, GL blocks of 16, 2 rollouts of 64
     periods): with the law reading the history before the update writes it (law_state off, the old
     order), XLA copies the (2, 7, 16) history buffer at every period -- the tool counts >= 64 such
     copies per call, each in a loop body run 64 times; with the law reading the updated buffer
     (Controller.law_state, the loop's order) there is no copy of it left, and the loop is the same."""
-    from benchmarks.hlo_copies import copies
-
     import marse_jax as mj
     from marse_jax import controllers as C
     from marse_jax import references as RF
