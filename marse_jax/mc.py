@@ -1,7 +1,13 @@
 """`marse-mc`: Monte-Carlo robustness of a gain set over draws of the person, the plant and the noise.
 
-    marse-mc --gains FILE.toml [--controller NAME] [--seeds N] [--duration S] [--mode sampled|continuous]
-             [--backend native|mjx|ffi|pallas] [--chunk C] [--dtype float64|float32] [--out DIR]
+    marse-mc --gains FILE.toml [--config SCENARIO.toml] [--controller NAME] [--seeds N] [--duration S]
+             [--mode sampled|continuous] [--backend native|mjx|ffi|pallas] [--chunk C] [--dtype float64|float32] [--out DIR]
+
+``--config``: the scenario of a tuning config (its ``[scenario]`` table, read as marse-tune reads it):
+controller, reference, duration, mode, control rate, substeps, integrator, disturbance sigma (every
+draw at that level), GL memory and blocks, unroll, the nominal body mass (no model error: the tuned
+controller's model), the body-mass and friction ranges, backend and dtype -- so that a gain set is
+evaluated on exactly the scenario it was tuned for. A flag given as well overrides the file's key.
 
 Each draw i (from ``fold_in(PRNGKey(seed), i)``, so a draw does not depend on chunking or sharding):
   * body mass of the person, uniform in --body-mass (anthropometric arm on the links, Winter);
@@ -40,7 +46,7 @@ import numpy as np
 from . import backends
 from . import params as P
 from . import references as RF
-from .config import ConfigError, find_config, load_gain_file
+from .config import ConfigError, find_config, load_gain_file, load_toml, validate_tuning
 from .controllers import ControlOptions, get_controller, make_gains
 from .draws import Family
 from .loop import LoopConfig, rollout
@@ -292,31 +298,65 @@ def plot(out_dir, setup: Setup, res, draws, summary, seed, ranges, dtype):
 def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--gains", default="results/tuned/default.toml", help="gain file (schema of configs/paper.toml)")
+    ap.add_argument("--config", help="tuning config whose [scenario] sets the defaults of the flags below (module docstring)")
     ap.add_argument("--controller", help="default: the gain file's")
     ap.add_argument("--seeds", type=int, default=256, help="number of draws")
-    ap.add_argument("--duration", type=float, default=2.0, help="s per rollout")
-    ap.add_argument("--mode", default="sampled", choices=["sampled", "continuous"])
-    ap.add_argument("--backend", default="native", choices=backends.NAMES,
+    ap.add_argument("--duration", type=float, help="s per rollout (default 2, or the config's)")
+    ap.add_argument("--mode", choices=["sampled", "continuous"], help="default sampled, or the config's")
+    ap.add_argument("--backend", choices=backends.NAMES,
                     help="plant dynamics: native (our jnp code), mjx (MuJoCo MJX), ffi (our model in C++, CPU, sampled mode), "
                          "pallas (our model as single Pallas kernels, GPU, sampled mode)")
-    ap.add_argument("--reference", default="hand_to_mouth", choices=["hand_to_mouth", "sine"])
-    ap.add_argument("--control-rate", type=float, default=1000.0)
-    ap.add_argument("--substeps", type=int, default=2)
-    ap.add_argument("--memory", type=float, default=0.25, help="GL memory, s")
-    ap.add_argument("--gl-block", type=int, default=64, help="GL sums in blocks of this many steps (FFT far part; 0: one ring-buffer sum per step); equal to rounding (default 64)")
-    ap.add_argument("--body-mass", type=float, nargs=2, default=[50.0, 110.0])
-    ap.add_argument("--friction-scale", type=float, nargs=2, default=[0.5, 1.5])
-    ap.add_argument("--sigma", type=float, nargs=2, default=[0.0, 2.0], help="disturbance level range, N m")
-    ap.add_argument("--model-error", type=float, default=0.2)
-    ap.add_argument("--nominal-mass", type=float, default=75.0)
+    ap.add_argument("--reference", choices=["hand_to_mouth", "sine"])
+    ap.add_argument("--control-rate", type=float, help="Hz (default 1000)")
+    ap.add_argument("--substeps", type=int, help="plant steps per control period (default 2)")
+    ap.add_argument("--integrator", choices=["rk4", "euler"], help="the sampled mode's plant step (default rk4)")
+    ap.add_argument("--memory", type=float, help="GL memory, s (default 0.25)")
+    ap.add_argument("--gl-block", type=int, help="GL sums in blocks of this many steps (FFT far part; 0: one ring-buffer sum per step); equal to rounding (default 64)")
+    ap.add_argument("--body-mass", type=float, nargs=2, help="range of the person's body mass, kg (default 50 110)")
+    ap.add_argument("--friction-scale", type=float, nargs=2, help="range of the plant's friction scale (default 0.5 1.5)")
+    ap.add_argument("--sigma", type=float, nargs=2, help="disturbance level range, N m (default 0 2; with --config its sigma)")
+    ap.add_argument("--model-error", type=float, help="relative nominal mass error, uniform in +-this (default 0.2; with --config 0)")
+    ap.add_argument("--nominal-mass", type=float, help="kg, the person in the controller's model (default 75)")
     ap.add_argument("--chunk", type=int, default=64, help="draws per device per chunk")
-    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--dtype", choices=["float64", "float32"], help="default float64, or the config's")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="results/mc/run", help="output folder: built beside it, moved into place in one rename")
     ap.add_argument("--force", action="store_true", help="replace --out if it exists and is not empty")
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
+
+
+MC_DEFAULTS = {"duration": 2.0, "mode": "sampled", "backend": "native", "reference": "hand_to_mouth", "control_rate": 1000.0,
+               "substeps": 2, "integrator": "rk4", "memory": 0.25, "gl_block": 64, "unroll": 1, "body_mass": [50.0, 110.0],
+               "friction_scale": [0.5, 1.5], "sigma": [0.0, 2.0], "model_error": 0.2, "nominal_mass": 75.0, "dtype": "float64"}
+
+
+def scenario_settings(path: str) -> dict:
+    """marse-mc's settings of a tuning config's [scenario] (validated as marse-tune validates it):
+    the same loop, plant draws and controller model; every draw at the scenario's disturbance
+    level, no nominal-model error."""
+    s = validate_tuning(load_toml(path))["scenario"]
+    sigma = s["disturbance_sigma"]
+    return {"controller": s["controller"], "duration": s["duration"], "mode": s["mode"], "reference": s["reference"],
+            "backend": backends.auto(s["mode"]) if s["backend"] == "auto" else s["backend"],
+            "control_rate": s["control_rate"], "substeps": s["substeps"], "integrator": s["integrator"], "memory": s["memory_s"],
+            "gl_block": s["gl_block"], "unroll": s["unroll"], "body_mass": list(s["body_mass"]),
+            "friction_scale": list(s["friction_scale"]), "sigma": [sigma, sigma], "model_error": 0.0,
+            "nominal_mass": s["nominal_body_mass"], "dtype": s["dtype"]}
+
+
+def _settle(args):
+    """Fill the flags not given: from --config's scenario where given, else marse-mc's defaults."""
+    base = dict(MC_DEFAULTS)
+    args.config_controller = None
+    if args.config:
+        base.update(scenario_settings(args.config))
+        args.config_controller = base.pop("controller")
+    for k, v in base.items():
+        if getattr(args, k, None) is None:
+            setattr(args, k, v)
+    return args
 
 
 def _check(args):
@@ -370,11 +410,16 @@ def main(argv=None):
     args = _parse(argv)
 
     try:
+        _settle(args)
         _check(args)
         if not os.path.exists(find_config(args.gains)):
             raise ConfigError(f"--gains {args.gains!r} does not exist; run marse-tune first (it writes "
                               "results/tuned/default.toml), or give --gains FILE (configs/paper.toml: the paper's gains)")
         name, table = load_gain_file(args.gains)
+        if args.config_controller and not args.controller and name != args.config_controller:
+            raise ConfigError(f"--gains {args.gains!r} holds gains of {name}, --config {args.config!r} tunes "
+                              f"{args.config_controller}; give a gain file of that controller, or --controller NAME")
+        args.controller = args.controller or args.config_controller
     except ConfigError as exc:
         print(f"marse-mc: {exc}", file=sys.stderr)
         raise SystemExit(2)
@@ -395,7 +440,8 @@ def main(argv=None):
     setup = Setup(controller=get_controller(args.controller or name), gains=gains,
                   reference=RF.hand_to_mouth() if args.reference == "hand_to_mouth" else RF.sine(),
                   duration=args.duration,
-                  cfg=LoopConfig(mode=args.mode, h=1.0 / args.control_rate, substeps=args.substeps, disturbance_sigma=1.0),
+                  cfg=LoopConfig(mode=args.mode, h=1.0 / args.control_rate, substeps=args.substeps, disturbance_sigma=1.0,
+                                 integrator=args.integrator if args.mode == "sampled" else "rk4", unroll=args.unroll),
                   options=ControlOptions(memory_s=args.memory, gl_block=args.gl_block), robot=robot, nominal_mass=args.nominal_mass, backend=args.backend)
     ranges = {"body_mass": args.body_mass, "friction_scale": args.friction_scale, "sigma": args.sigma, "model_error": args.model_error}
     if not args.quiet:
@@ -407,8 +453,9 @@ def main(argv=None):
     if timing["draws_per_s_after_first_chunk"]:
         timing["closed_loop_steps_per_s"] = timing["draws_per_s_after_first_chunk"] * steps
     summary["timing"] = timing
-    summary["setup"] = {"gains_file": args.gains, "controller": setup.controller.name, "duration_s": args.duration, "mode": args.mode,
+    summary["setup"] = {"gains_file": args.gains, "config": args.config, "controller": setup.controller.name, "duration_s": args.duration, "mode": args.mode,
                         "backend": args.backend, "dtype": args.dtype, "control_rate_hz": args.control_rate, "substeps": args.substeps,
+                        "integrator": setup.cfg.integrator, "unroll": args.unroll, "memory_s": args.memory,
                         "reference": args.reference, "gl_block": args.gl_block, "ranges": ranges, "nominal_mass": args.nominal_mass, "seed": args.seed,
                         "device": f"{jax.device_count()} x {jax.devices()[0].device_kind}", "jax": jax.__version__}
     for k in METRICS:  # a non-finite statistic would be a bug of ours: refuse to write it

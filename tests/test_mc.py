@@ -112,3 +112,64 @@ def test_float32_and_float64_runs_draw_the_same_plants():
     d64 = L.draw(jax.random.PRNGKey(5), 8, L.make_scenario(cfg, dtype="float64"))[2]
     for k in d64:
         np.testing.assert_allclose(np.asarray(d32[k], np.float64), np.asarray(d64[k]), rtol=1e-6, err_msg=k)
+
+
+def test_config_evaluates_the_scenario_it_names(tmp_path):
+    """marse-mc --config configs/default.toml: each draw's rollout is the tuning scenario's rollout
+    of that draw (the loop, integrator, GL options, disturbance level, nominal model with no mass
+    error): its RMSE and peak torque equal those of tuning.loss's scenario rolled out here on the
+    plant of the draw's body mass and friction scale with the draw's noise key (1e-9). A flag given
+    with --config overrides the file's key (--substeps 2)."""
+    import jax
+    import jax.numpy as jnp
+
+    import marse_jax as mj
+    from marse_jax import config as C
+    from marse_jax import mc
+    from tuning import loss as L
+
+    jax.config.update("jax_enable_x64", True)
+    out = tmp_path / "mc"
+    gains = os.path.join(ROOT, "configs", "tune_init.toml")
+    mc.main(["--config", "configs/default.toml", "--gains", gains, "--seeds", "3", "--duration", "0.3",
+             "--out", str(out), "--no-plots", "--quiet"])
+    summary, d = json.loads((out / "summary.json").read_text()), np.load(out / "draws.npz")
+    st = summary["setup"]
+    assert (st["integrator"], st["substeps"], st["gl_block"], st["memory_s"], st["unroll"]) == ("euler", 1, 64, 0.25, 4), st
+    np.testing.assert_array_equal(d["draw_sigma"], 0.5)
+    np.testing.assert_array_equal(d["draw_model_error"], 0.0)
+
+    cfg = C.validate_tuning({**C.load_toml("configs/default.toml"), "scenario": {**C.load_toml("configs/default.toml")["scenario"],
+                                                                                  "duration": 0.3}})
+    sc = L.make_scenario(cfg)
+    g = mj.make_gains(**C.load_gain_file(gains)[1])
+    for i in range(3):
+        plant = mj.scale_params(mj.add_human_arm(sc.robot, d["draw_body_mass"][i]), 1.0, d["draw_friction_scale"][i])
+        tr = mj.rollout(plant, sc.nominal, sc.controller, g, sc.reference, sc.duration, jnp.asarray(d["draw_key"][i]), cfg=sc.loop,
+                        options=sc.options, q0=sc.reference(jnp.asarray(0.0))[0], backend=sc.backend)
+        m = mj.compute_metrics(tr)
+        np.testing.assert_allclose(d["rmse"][i], m["rmse"], rtol=1e-9, err_msg=f"draw {i}")
+        np.testing.assert_allclose(d["peak_torque"][i], m["peak_torque"], rtol=1e-9, err_msg=f"draw {i}")
+
+    mc.main(["--config", "configs/default.toml", "--gains", gains, "--seeds", "1", "--duration", "0.05", "--substeps", "2",
+             "--out", str(tmp_path / "mc2"), "--no-plots", "--quiet"])
+    assert json.loads((tmp_path / "mc2" / "summary.json").read_text())["setup"]["substeps"] == 2
+
+
+def test_config_errors_name_the_key(tmp_path, capsys):
+    """A bad --config value is refused naming the config key, and a gain file of another controller
+    than the scenario's is refused; nothing is written."""
+    from marse_jax import mc
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scenario]\nintegrator = "rk5"\n')
+    pid = tmp_path / "pid.toml"
+    pid.write_text(open(os.path.join(ROOT, "configs", "tune_init.toml")).read().replace('controller = "NCFPIDSMC"', 'controller = "PID"'))
+    out = tmp_path / "out"
+    for cfg, gains, key in ((bad, "configs/tune_init.toml", "scenario.integrator"),
+                            ("configs/default.toml", str(pid), None)):
+        with pytest.raises(SystemExit) as exc:
+            mc.main(["--config", str(cfg), "--gains", gains, "--out", str(out), "--seeds", "1"])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and (key in err if key else "holds gains of" in err), err
+        assert not out.exists()
