@@ -11,6 +11,8 @@ noise seed) it computes every draw's gradient of the training cost:
 * noise: the mean gradient's norm against the draws' spread, ``b_star = tr(Cov) / |mean|^2`` -- the
   batch size at which the mean of b draws' gradients has a signal-to-noise ratio of 1;
 * bias of truncation and smoothing: the cosine between the mean gradients of the variants;
+* conditioning: each coordinate's root-mean-square gradient over the draws (the scale Adam divides
+  by), by gain, and the eigenvalues of the empirical Fisher matrix G^T G / draws;
 * does it point downhill on what is evaluated (exact sign, exact plant, 64 held-out draws, common
   random numbers)? The held-out cost's central difference along each variant's mean direction, with
   steps of 0.05 in theta, against that direction's predicted slope.
@@ -73,7 +75,13 @@ def main(argv=None):
         variants[name] = {"grad_window_s": window, "phi": phi, "mean_norm": float(np.linalg.norm(mean)),
                           "per_draw_norm_median": float(np.median(np.linalg.norm(G, axis=1))),
                           "per_draw_norm_max": float(np.max(np.linalg.norm(G, axis=1))),
-                          "b_star": trace_cov / float(mean @ mean), "train_cost_mean": float(costs.mean()), "_mean": mean}
+                          "b_star": trace_cov / float(mean @ mean), "train_cost_mean": float(costs.mean()), "_mean": mean,
+                          # conditioning, diagonal: each coordinate's root-mean-square gradient over the draws (what
+                          # Adam divides by), per gain group and its spread; the empirical Fisher's eigenvalues
+                          "coordinate_rms_by_gain": {k: np.sqrt(np.mean(G[:, i * 7:(i + 1) * 7] ** 2, 0)).tolist()
+                                                     for i, k in enumerate(cfg["train"]["tune"])} if cfg["train"]["per_joint"] else None,
+                          "coordinate_rms_max_over_min": float(np.sqrt(np.mean(G ** 2, 0)).max() / np.sqrt(np.mean(G ** 2, 0)).min()),
+                          "fisher_eigenvalues": np.linalg.eigvalsh(G.T @ G / len(G))[::-1][:len(G)].tolist()}
         print(f"{name}: |mean grad| {np.linalg.norm(mean):.3g}, per-draw median {variants[name]['per_draw_norm_median']:.3g}, "
               f"b* {variants[name]['b_star']:.3g}  ({time.perf_counter() - t0:.0f} s)", flush=True)
     names = list(variants)

@@ -56,13 +56,18 @@ def ffi() -> Plant:
 FFI = Plant("ffi", ffi_plant.step, ffi_plant.inverse_dynamics)
 
 
-@functools.lru_cache(maxsize=None)
 def pallas(block: int = 128, adjoint: str = "kernel") -> Plant:
     """The same two as single Pallas kernels (:mod:`marse_jax.pallas_plant`; GPU, sampled mode; off
     a GPU in Pallas' interpreter, for tests). ``block``: arms per program; ``adjoint``: reverse
-    mode by the adjoint kernel ("kernel") or by XLA's VJP of the kernel's code ("xla")."""
+    mode by the adjoint kernel ("kernel") or by XLA's VJP of the kernel's code ("xla"). The same
+    settings give the same value (one compile)."""
     if adjoint not in ("kernel", "xla"):
         raise ValueError(f"pallas(adjoint={adjoint!r}); use 'kernel' or 'xla'")
+    return _pallas(int(block), adjoint)
+
+
+@functools.lru_cache(maxsize=None)
+def _pallas(block: int, adjoint: str) -> Plant:
     from . import pallas_plant  # Triton and Pallas load only when a Pallas backend is asked for (~1 s)
 
     return Plant("pallas", functools.partial(pallas_plant.step, block=block, adjoint=adjoint),
@@ -73,8 +78,9 @@ def mjx(model) -> Plant:
     """MuJoCo MJX's rigid-body dynamics as the plant (``mjx.step`` per substep; ``M`` and the bias
     forces from ``mjx.forward`` in the continuous mode), ``model`` from
     :func:`marse_jax.mjx_plant.mjx_model` at the plant step and integrator of the loop (traced
-    models, e.g. one per plant draw under ``vmap``, work too). Friction, saturation, backlash and
-    the disturbance still come from the plant parameters; the controller's model is the native one."""
+    models, e.g. one per plant draw under ``vmap``, work too; not with ``Windows(parallel=True)``,
+    whose reverse rules would close over a traced model). Friction, saturation, backlash and the
+    disturbance still come from the plant parameters; the controller's model is the native one."""
 
     def step(params, q, qd, tau, h, method="rk4", external=0.0, friction_smooth=0.0):
         return mjx_plant.step(model, q, qd, tau - plant.joint_friction(params, qd, friction_smooth) - external)

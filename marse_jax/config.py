@@ -63,7 +63,7 @@ DEFAULTS = {  # configs/default.toml's values (tested): a key a config leaves ou
     },
     "train": {
         "init": "configs/tune_init.toml", "steps": 30, "seeds": 8, "eval_seeds": 64, "learning_rate": 0.05,
-        "clip_norm": 1.0, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
+        "clip_norm": 1.0, "adam_eps": 1e-8, "phi_start": 0.5, "phi_end": 0.02, "per_joint": True,
         "tune": list(GAIN_KEYS), "checkpoint_every": 128, "seed": 0, "grad_window_s": 1.0,
         "parallel_windows": False, "friction_smooth": 0.0, "window_sample": 0,
     },
@@ -153,6 +153,7 @@ def validate_tuning(cfg: dict) -> dict:
     t["eval_seeds"] = _number("train.eval_seeds", t["eval_seeds"], lo=1, hi=100000, integer=True)
     t["learning_rate"] = _number("train.learning_rate", t["learning_rate"], lo=0.0, lo_open=True, hi=10.0)
     t["clip_norm"] = _number("train.clip_norm", t["clip_norm"], lo=0.0, lo_open=True)
+    t["adam_eps"] = _number("train.adam_eps", t["adam_eps"], lo=0.0, lo_open=True, hi=1.0)
     t["phi_start"] = _number("train.phi_start", t["phi_start"], lo=0.0, lo_open=True)
     t["phi_end"] = _number("train.phi_end", t["phi_end"], lo=0.0, lo_open=True)
     t["checkpoint_every"] = _number("train.checkpoint_every", t["checkpoint_every"], lo=0, integer=True)

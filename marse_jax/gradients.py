@@ -8,8 +8,8 @@
 Every strategy runs the same forward pass (the same values); they differ in what reverse mode
 stores and which derivative it returns. A strategy owns the layout of the steps (its checkpoint
 blocks and windows, rounded up to whole GL blocks: :func:`layout`) and runs them
-(``strategy.run(pieces, carry, head, n_run)``, called by :func:`marse_jax.loop.rollout` with the
-loop's pieces: :class:`Pieces`).
+(``strategy.run(pieces, carry, head, n_run, B, W)``, called by :func:`marse_jax.loop.rollout` with
+the loop's pieces, :class:`Pieces`, and the layout's checkpoint block ``B`` and window ``W``).
 """
 from __future__ import annotations
 

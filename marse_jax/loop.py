@@ -317,8 +317,9 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
         def run(carry, ks):
             """The steps ``ks`` (a multiple of b of them when b > 0), flushing after every b; with
             blocks the carry is (loop carry, block-constant leaves)."""
-            if not b:
-                return jax.lax.scan(body, carry, ks, unroll=int(cfg.unroll))
+            if not b:  # (outputs as a plain tuple, as every other path gives them: the windows' rules rely on it)
+                c, o = jax.lax.scan(body, carry, ks, unroll=int(cfg.unroll))
+                return c, tuple(o)
 
             def blk(c, kb):
                 inner, blockvals = c

@@ -339,7 +339,7 @@ def scenario_settings(path: str) -> dict:
     s = validate_tuning(load_toml(path))["scenario"]
     sigma = s["disturbance_sigma"]
     return {"controller": s["controller"], "duration": s["duration"], "mode": s["mode"], "reference": s["reference"],
-            "backend": backends.auto(s["mode"]) if s["backend"] == "auto" else s["backend"],
+            "backend": s["backend"],  # "auto" is resolved once the mode is final (main)
             "control_rate": s["control_rate"], "substeps": s["substeps"], "integrator": s["integrator"], "memory": s["memory_s"],
             "gl_block": s["gl_block"], "unroll": s["unroll"], "body_mass": list(s["body_mass"]),
             "friction_scale": list(s["friction_scale"]), "sigma": [sigma, sigma], "model_error": 0.0,
@@ -353,9 +353,15 @@ def _settle(args):
     if args.config:
         base.update(scenario_settings(args.config))
         args.config_controller = base.pop("controller")
+    given = {k for k in base if getattr(args, k, None) is not None}
     for k, v in base.items():
-        if getattr(args, k, None) is None:
+        if k not in given:
             setattr(args, k, v)
+    if args.mode == "continuous" and args.integrator != "rk4":
+        if "integrator" in given:
+            raise ConfigError(f"--integrator: {args.integrator} steps the sampled mode's plant; the continuous mode has its own "
+                              "implicit step; use --mode sampled, or leave --integrator out")
+        args.integrator = "rk4"  # (a sampled config's integrator, evaluated in the continuous mode)
     return args
 
 
@@ -426,6 +432,8 @@ def main(argv=None):
 
     use_all_cpu_cores()
     cpu_codegen_flags()
+    if args.backend == "auto":  # (a config's; after the XLA flags: it asks JAX for the default device)
+        args.backend = backends.auto(args.mode)
 
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)

@@ -414,6 +414,31 @@ def test_parallel_windows_equal_the_windows_one_after_the_other():
     np.testing.assert_allclose(bad_p.q[:k], bad_s.q[:k], rtol=0, atol=1e-3 * scale)
 
 
+def test_parallel_windows_without_gl_blocks_equal_the_windows_in_sequence():
+    """Windows(parallel=True) for a controller without GL blocks (PID: its loop has no block flush,
+    the step outputs come from one plain scan): the same trajectory and truncated gradient as the
+    windows one after the other."""
+    p = mj.etsmarse_params()
+    plant = mj.scale_params(mj.add_human_arm(p, 90.0), 1.0, 1.3)
+    nominal = mj.add_human_arm(p, 75.0)
+    ref = RF.hand_to_mouth()
+    g0 = C.make_gains(kp=200.0, ki=20.0, kd=10.0, mu=0.5, alpha=5.0, lam=1.0, ks=0.05)
+
+    def J(g, par):
+        cfg = R.LoopConfig(mode="sampled", h=1e-3, substeps=1, integrator="euler", disturbance_sigma=0.5,
+                           gradient=G.Windows(16, checkpoint_every=8, parallel=par))
+        tr = R.rollout(plant, nominal, C.PID, g, ref, 0.048, jax.random.PRNGKey(3), cfg=cfg, q0=ref(0.0)[0], backend="ffi")
+        return jnp.sum(tr.e ** 2) + 1e-6 * jnp.sum(tr.u ** 2)
+
+    vg = jax.jit(jax.value_and_grad(J), static_argnums=1)
+    (v0, g_seq), (v1, g_par) = vg(g0, False), vg(g0, True)
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-12)
+    for f in ("kp", "ki", "kd"):
+        a, b = np.asarray(getattr(g_par, f)), np.asarray(getattr(g_seq, f))
+        assert np.max(np.abs(b)) > 0, f
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.max(np.abs(b)), err_msg=f"d/d{f}")
+
+
 def test_window_sample_is_the_picked_windows_gradients_scaled():
     """gradients.Windows(sample=m): the backward pass differentiates m of the nw parallel windows,
     drawn from the rollout's key, and scales them by nw / m. Against its definition: the same as

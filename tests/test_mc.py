@@ -166,10 +166,16 @@ def test_config_errors_name_the_key(tmp_path, capsys):
     pid = tmp_path / "pid.toml"
     pid.write_text(open(os.path.join(ROOT, "configs", "tune_init.toml")).read().replace('controller = "NCFPIDSMC"', 'controller = "PID"'))
     out = tmp_path / "out"
-    for cfg, gains, key in ((bad, "configs/tune_init.toml", "scenario.integrator"),
-                            ("configs/default.toml", str(pid), None)):
+    for cfg, gains, extra, key in ((bad, "configs/tune_init.toml", [], "scenario.integrator"),
+                                   ("configs/default.toml", str(pid), [], "holds gains of"),
+                                   ("configs/default.toml", "configs/tune_init.toml", ["--mode", "continuous", "--integrator", "euler"],
+                                    "--integrator")):
         with pytest.raises(SystemExit) as exc:
-            mc.main(["--config", str(cfg), "--gains", gains, "--out", str(out), "--seeds", "1"])
+            mc.main(["--config", str(cfg), "--gains", gains, "--out", str(out), "--seeds", "1", *extra])
         err = capsys.readouterr().err
-        assert exc.value.code == 2 and (key in err if key else "holds gains of" in err), err
+        assert exc.value.code == 2 and key in err, err
         assert not out.exists()
+    # the config's mode overridden: its integrator gives way to the continuous step, and "auto" waits
+    # for the final mode (resolved in main, after the XLA flags are set)
+    args = mc._settle(mc._parse(["--config", "configs/default.toml", "--mode", "continuous"]))
+    assert (args.mode, args.integrator, args.backend) == ("continuous", "rk4", "auto")

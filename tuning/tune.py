@@ -116,7 +116,7 @@ class Tuner:
         self.theta0 = objective.theta0
         self.steps = t["steps"]
         schedule = optax.cosine_decay_schedule(t["learning_rate"], max(1, self.steps), alpha=0.1)
-        self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), optax.scale_by_adam(), optax.scale_by_schedule(schedule), optax.scale(-1.0))
+        self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), optax.scale_by_adam(eps=t["adam_eps"]), optax.scale_by_schedule(schedule), optax.scale(-1.0))
         self.key = jax.random.PRNGKey(t["seed"])
         value_and_grad = jax.value_and_grad(objective.loss_and_aux, has_aux=True)
         self._vg = jax.jit(value_and_grad)  # the gradient alone (benchmarks time it apart from the step)
