@@ -40,11 +40,12 @@ vs-baselines: $(VENV)/.installed
 	$(PY) benchmarks/tuner_vs_baselines.py --force
 	$(PY) benchmarks/tuner_vs_baselines.py --methods cmaes random --draws-per-candidate 8 --into results/tuning/vs_baselines.json
 
-# Two levers of the gradient tuner against the default (docs/tuning.md, "Levers tried"): a wider final
-# boundary layer (5 seeds, gradient only), and 4 draws x 60 steps against CMA-ES on 8 draws at its
+# Levers of the gradient tuner against the default (docs/tuning.md, "Levers tried"): a wider final
+# boundary layer and a larger Adam epsilon (5 seeds each, gradient only), and 4 draws x 60 steps against CMA-ES on 8 draws at its
 # wall time (10 seeds; ~30 min on 2 cores)
 levers: $(VENV)/.installed
 	$(PY) benchmarks/tuner_vs_baselines.py --methods gradient --seeds 0 1 2 3 4 --set train.phi_end=0.1 --out results/tuning/levers/phi_end0.1.json --force
+	$(PY) benchmarks/tuner_vs_baselines.py --methods gradient --seeds 0 1 2 3 4 --set train.adam_eps=1e-3 --out results/tuning/levers/adam_eps1e-3.json --force
 	$(PY) benchmarks/tuner_vs_baselines.py --methods gradient --set train.seeds=4 train.steps=60 --out results/tuning/levers/draws4_steps60.json --force
 	$(PY) benchmarks/tuner_vs_baselines.py --methods cmaes --draws-per-candidate 8 --set train.seeds=4 train.steps=60 --into results/tuning/levers/draws4_steps60.json
 
