@@ -231,3 +231,20 @@ def test_a_missing_compiler_is_one_line_of_warning(tmp_path):
     env.pop("CXX")  # with the compiler: no word
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.stdout.split() == ["ffi", "ffi"] and "marse" not in out.stderr, out.stderr
+
+
+def test_settings_override_config_keys_and_bad_ones_are_named():
+    """apply_overrides (benchmarks' --set SECTION.KEY=VALUE): TOML values land in their table (a
+    copy: the config given is unchanged) and are then validated like the file's; a malformed
+    setting names itself and the expected form."""
+    cfg = C.load_toml("configs/default.toml")
+    out = C.apply_overrides(cfg, ["train.seeds=4", "scenario.body_mass=[60.0, 90.0]", 'scenario.integrator="rk4"'])
+    v = C.validate_tuning(out)
+    assert (v["train"]["seeds"], v["scenario"]["body_mass"], v["scenario"]["integrator"]) == (4, [60.0, 90.0], "rk4")
+    assert cfg["train"]["seeds"] == 8 and cfg["scenario"]["integrator"] == "euler"
+    for bad, words in (("train.seeds", "SECTION.KEY=VALUE"), ("seeds=4", "SECTION.KEY=VALUE"),
+                       ("scenario.integrator=rk4", "quote strings")):
+        with pytest.raises(C.ConfigError, match=words):
+            C.apply_overrides(cfg, [bad])
+    with pytest.raises(C.ConfigError, match="train.bogus"):
+        C.validate_tuning(C.apply_overrides(cfg, ["train.bogus=1"]))
