@@ -143,17 +143,18 @@ def test_config_evaluates_the_scenario_it_names(tmp_path):
                                                                                   "duration": 0.3}})
     sc = L.make_scenario(cfg)
     g = mj.make_gains(**C.load_gain_file(gains)[1])
-    for i in range(3):
-        plant = mj.scale_params(mj.add_human_arm(sc.robot, d["draw_body_mass"][i]), 1.0, d["draw_friction_scale"][i])
-        tr = mj.rollout(plant, sc.nominal, sc.controller, g, sc.reference, sc.duration, jnp.asarray(d["draw_key"][i]), cfg=sc.loop,
+    def one(b, f, key):
+        plant = mj.scale_params(mj.add_human_arm(sc.robot, b), 1.0, f)
+        tr = mj.rollout(plant, sc.nominal, sc.controller, g, sc.reference, sc.duration, key, cfg=sc.loop,
                         options=sc.options, q0=sc.reference(jnp.asarray(0.0))[0], backend=sc.backend)
-        m = mj.compute_metrics(tr)
-        np.testing.assert_allclose(d["rmse"][i], m["rmse"], rtol=1e-9, err_msg=f"draw {i}")
-        np.testing.assert_allclose(d["peak_torque"][i], m["peak_torque"], rtol=1e-9, err_msg=f"draw {i}")
+        return mj.compute_metrics(tr)
 
-    mc.main(["--config", "configs/default.toml", "--gains", gains, "--seeds", "1", "--duration", "0.05", "--substeps", "2",
-             "--out", str(tmp_path / "mc2"), "--no-plots", "--quiet"])
-    assert json.loads((tmp_path / "mc2" / "summary.json").read_text())["setup"]["substeps"] == 2
+    m = jax.jit(jax.vmap(one))(jnp.asarray(d["draw_body_mass"]), jnp.asarray(d["draw_friction_scale"]), jnp.asarray(d["draw_key"]))
+    np.testing.assert_allclose(d["rmse"], m["rmse"], rtol=1e-9)
+    np.testing.assert_allclose(d["peak_torque"], m["peak_torque"], rtol=1e-9)
+
+    args = mc._settle(mc._parse(["--config", "configs/default.toml", "--substeps", "2"]))
+    assert (args.substeps, args.integrator, args.unroll) == (2, "euler", 4)
 
 
 def test_config_errors_name_the_key(tmp_path, capsys):
