@@ -28,13 +28,16 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import marse_jax as mj
     from marse_jax.config import load_gain_file
+    from tuning.objective import make_objective
     from tuning.tune import _parse, load_config, make_evaluator
 
     ns = _parse(["--config", args.config])  # marse-tune's own defaults for everything else
-    cfg, _ = load_config(ns)
+    cfg, init = load_config(ns)
+    if args.mode != cfg["scenario"]["mode"]:  # the same config evaluated in the other loop mode
+        cfg = {**cfg, "scenario": {**cfg["scenario"], "mode": args.mode, "integrator": "rk4", "backend": "auto"}}
     n = args.seeds or cfg["train"]["eval_seeds"]
     t0 = time.perf_counter()
-    evaluate = make_evaluator(cfg, n, args.mode)
+    evaluate = make_evaluator(make_objective(cfg, init=init), n)
     out = {"config": args.config, "mode": args.mode, "seeds": n, "results": {}}
     for i, path in enumerate(args.gains):
         _, table = load_gain_file(path)

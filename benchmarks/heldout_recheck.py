@@ -5,7 +5,7 @@ re-evaluated on fresh held-out draws, so that a ranking is not an accident of th
         [--json results/tuning/budget_60/vs_baselines.recheck.json] [--force]
 
 For each seed of OUT and each method in it: the final theta, evaluated (exact sign, float64, the
-whole motion) on ``--draws`` rollouts from ``fold_in(PRNGKey(seed), RECHECK_FOLD)`` -- disjoint from
+whole motion) on ``--draws`` rollouts from the "recheck" stream of marse_jax.streams -- disjoint from
 the training keys (folds 0 .. steps - 1), the gradient-free searches' keys (the same folds) and the
 first held-out draws (fold 10**6); the initial gains too, on the same draws. Prints per seed the methods' costs and, per pair of methods, on
 how many seeds the first is lower and the ratio of their medians; writes them to ``--json``.
@@ -27,12 +27,12 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
+from marse_jax import streams  # noqa: E402
 from marse_jax.config import ConfigError, apply_overrides, find_config, load_toml, validate_tuning  # noqa: E402
 from marse_jax.outputs import OutputError, check_file, write_file  # noqa: E402
 from tuning.loss import DIVERGED_COST  # noqa: E402
 from tuning.objective import make_objective  # noqa: E402
 
-RECHECK_FOLD = 2 * 10**6
 
 
 def main(argv=None):
@@ -61,7 +61,7 @@ def main(argv=None):
     for i, seed in enumerate(doc["seeds"]):
         cfg = validate_tuning({**base, "train": {**base.get("train", {}), "seed": seed, "init": init}})
         obj = make_objective(cfg)
-        key = jax.random.fold_in(jax.random.PRNGKey(seed), RECHECK_FOLD)
+        key = streams.key("recheck", seed)
         line = [f"seed {seed}"]
         for m in costs:
             theta = obj.theta0 if m == "initial" else np.asarray(methods[m][i])
@@ -78,7 +78,7 @@ def main(argv=None):
                    "seeds_worse_than_initial": int(np.sum(np.array([x["mean"] for x in v]) > start))}
                for m, v in costs.items()}
     print(json.dumps({"summary": summary, "pairs": pairs}, indent=1))
-    write_file(out, json.dumps({"output": args.output, "draws": args.draws, "fold": RECHECK_FOLD, "seeds": doc["seeds"],
+    write_file(out, json.dumps({"output": args.output, "draws": args.draws, "fold": streams.FOLDS["recheck"], "seeds": doc["seeds"],
                                 "costs": costs, "summary": summary, "pairs": pairs}, indent=1))
 
 

@@ -29,11 +29,11 @@ import numpy as np  # noqa: E402
 
 import marse_jax as mj  # noqa: E402
 from marse_jax import config as C  # noqa: E402
+from marse_jax import streams  # noqa: E402
 from tuning.loss import DIVERGED_COST  # noqa: E402
 from tuning.objective import make_objective  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-GRID_FOLD = 3 * 10**6
 MU = [0.5]  # mu < 1 keeps the newest GL weights small at 1 kHz (configs/tune_init.toml)
 GRIDS = {  # units: PID, FPID, NCFPIDSMC kp, ki, kd in N m per rad (s); CTPD kp, kd in 1/s^2, 1/s (acceleration)
     "PID": {"kp": [50, 200, 800], "ki": [2, 20, 200], "kd": [1, 2, 5]},
@@ -56,7 +56,7 @@ def main(argv=None):
     ap.add_argument("--controllers", nargs="+", default=list(GRIDS), choices=list(GRIDS))
     args = ap.parse_args(argv)
     _, base = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))  # gains a law does not read
-    key = jax.random.fold_in(jax.random.PRNGKey(0), GRID_FOLD)
+    key = streams.key("initial-gain grid", 0)
     picks = {}
     for name in args.controllers:
         ctrl = mj.get_controller(name)

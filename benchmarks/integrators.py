@@ -51,7 +51,7 @@ def main(argv=None):
         plants, keys, _ = L.draw(jax.random.PRNGKey(12345), args.seeds, sc)  # the same draws for every form
         def terms(p, k):
             cost, div, tr = L.rollout_cost(gains, p, k, sc, exact_sign=True)
-            return L.cost_terms(tr, p, sc)[:3] + (cost, div, mj.compute_metrics(tr)["rmse"])
+            return L.cost_terms(tr, p, sc.cost, sc.duration)[:3] + (cost, div, mj.compute_metrics(tr)["rmse"])
 
         ise, eff, tv, cost, div, rmse = jax.jit(jax.vmap(terms))(plants, keys)
         row = {"integrator": integ, "substeps": sub, "gl_block": b, "ise": float(ise.mean()), "effort": float(eff.mean()),

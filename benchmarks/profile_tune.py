@@ -122,7 +122,7 @@ def main(argv=None):
             g = L.from_theta(th, base)
             g = jax.tree.map(lambda x: jnp.broadcast_to(x, (t["seeds"],) + x.shape), g)
             costs, div, _ = vmap_sharded(lambda c, g_, p, k: L.rollout_cost(g_, p, k, sc, c), g, plants, keys, consts=phi)
-            return L.aggregate(costs, sc.risk_fraction), (costs, jnp.sum(div))
+            return L.aggregate(costs, sc.cost.risk_fraction), (costs, jnp.sum(div))
 
         fn = jax.jit(jax.value_and_grad(loss, has_aux=True) if grad else loss)
         try:

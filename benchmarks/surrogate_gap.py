@@ -80,7 +80,7 @@ def main(argv=None):
             out = {}
             for name, kw in (("exact", {"exact_sign": True}), ("tanh", {"phi": phi})):
                 cost, div, tr = L.rollout_cost(g, p, k, sc, **kw)
-                out[name] = {"cost": cost, "terms": jnp.stack(L.cost_terms(tr, p, sc)), "rmse": mj.compute_metrics(tr)["rmse"],
+                out[name] = {"cost": cost, "terms": jnp.stack(L.cost_terms(tr, p, sc.cost, sc.duration)), "rmse": mj.compute_metrics(tr)["rmse"],
                              "tv": jnp.sum(jnp.abs(jnp.diff(tr.u, axis=0)), axis=0) / sc.duration,
                              "sign_changes": jnp.sum(jnp.diff(jnp.sign(tr.s), axis=0) != 0, axis=0) / sc.duration, "diverged": div}
             return out

@@ -47,7 +47,6 @@ T_START = time.perf_counter()  # a run's budget counts from here (--run mode: th
 FRACTIONS = (1 / 3, 2 / 3, 1.0)
 SIGMA = 0.3
 VALIDATE_EVERY = 3  # generations between CMA-ES's validations (~6 s at 8 draws x 16: the tuner's every 10 steps)
-SELECTION_FOLD = 3 * 10**6 + 1  # the draws best_gradient_free is chosen on: no method selects on them
 METHOD = re.compile(r"^(gradient|cmaes_d(\d+)_p(\d+|def)(_lr)?)$")
 
 
@@ -125,7 +124,7 @@ def run_one(args):
         draws, pop, lr_adapt = int(m.group(2)), None if m.group(3) == "def" else int(m.group(3)), bool(m.group(4))
         import jax.numpy as jnp
 
-        from tuning.tune import VALIDATION_FOLD
+        from marse_jax import streams
 
         es = CMA(mean=np.asarray(obj.theta0, np.float64), sigma=SIGMA, population_size=pop, lr_adapt=lr_adapt, seed=seed)
         P = es.population_size
@@ -133,7 +132,7 @@ def run_one(args):
         population = obj.population.lower(np.zeros((P, obj.theta0.size)), root, draws).compile()
         # the tuner's safeguard, given to CMA-ES too: the start and the mean every VALIDATE_EVERY generations
         # and at the end scored on the tuner's validation draws, the best returned (its cost in the budget)
-        n_val, vkey = cfg["train"]["validation_draws"], jax.random.fold_in(root, VALIDATION_FOLD)
+        n_val, vkey = cfg["train"]["validation_draws"], streams.key("validation", seed)
         validate = jax.jit(lambda th: jnp.mean(obj.evaluate(th, vkey, n_val))).lower(np.zeros(obj.theta0.size)).compile()
         compile_s = elapsed()
         best = (float(validate(np.asarray(obj.theta0, np.float64))), 0, np.asarray(obj.theta0, np.float64))
@@ -187,12 +186,13 @@ def score(args, runs):
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
+    from marse_jax import streams
     from tuning.loss import DIVERGED_COST
     from tuning.objective import make_objective
     out, initial = {}, {}
     for seed in args.seeds:
         obj = make_objective(_config(args, seed))
-        vkey = jax.random.fold_in(jax.random.PRNGKey(seed), SELECTION_FOLD)
+        vkey = streams.key("selection", seed)
         c0 = np.asarray(obj.evaluate(obj.theta0, obj.heldout_key, args.heldout))
         initial[seed] = {"heldout": float(c0.mean()), "selection": float(np.mean(obj.evaluate(obj.theta0, vkey, args.selection)))}
         for method in args.methods:

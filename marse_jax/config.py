@@ -14,7 +14,7 @@ import tomllib
 import numpy as np
 
 from marse_jax import backends
-from marse_jax.controllers import CONTROLLERS, GAIN_FIELDS, GAIN_KEYS, MU_RANGE  # noqa: F401
+from marse_jax.controllers import CONTROLLERS, GAIN_FIELDS, GAIN_KEYS, GAIN_SPECS  # noqa: F401
 from marse_jax.outputs import write_file as atomic_write  # noqa: F401  (one file, renamed into place)
 
 
@@ -55,7 +55,7 @@ DEFAULTS = {  # configs/default.toml's values (tested): a key a config leaves ou
         "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 10.0, "mode": "sampled",
         "control_rate": 1000.0, "substeps": 1, "disturbance_sigma": 0.5, "memory_s": 0.25,
         "nominal_body_mass": 75.0, "body_mass": [50.0, 110.0], "friction_scale": [0.5, 1.5],
-        "backend": "auto", "integrator": "euler", "gl_block": 64, "unroll": 4, "dtype": "float64",
+        "backend": "auto", "integrator": "euler", "gl_block": 64, "unroll": 4, "dtype": "float64", "model_error": 0.0,
     },
     "loss": {
         "tracking_weight": 1.0, "tracking_scale": [0.0023, 0.082, 0.0046, 0.034, 0.0069, 0.0068, 0.0062],
@@ -89,10 +89,10 @@ def _number(key, v, lo=None, hi=None, lo_open=False, integer=False):
     return int(v) if integer else float(v)
 
 
-def _range(key, v, lo_open=0.0):
+def _range(key, v, lo_open=0.0, lo=None):
     if not (isinstance(v, list) and len(v) == 2):
         _fail(key, f"expected [low, high], got {v!r}", "give two numbers")
-    a, b = (_number(f"{key}[{i}]", x, lo=lo_open, lo_open=True) for i, x in enumerate(v))
+    a, b = (_number(f"{key}[{i}]", x, lo=lo_open if lo is None else lo, lo_open=lo is None) for i, x in enumerate(v))
     if a > b:
         _fail(key, f"low {a} > high {b}", "give [low, high] with low <= high")
     return [a, b]
@@ -122,7 +122,7 @@ def validate_tuning(cfg: dict) -> dict:
         _fail("scenario.reference", f"unknown reference {s['reference']!r}", "use 'hand_to_mouth' or 'sine'")
     if s["mode"] not in ("sampled", "continuous"):
         _fail("scenario.mode", f"unknown mode {s['mode']!r}", "use 'sampled' or 'continuous'")
-    names = ("auto",) + tuple(n for n in backends.NAMES if n != "mjx")  # (MJX needs a model per plant draw: marse-mc only)
+    names = ("auto",) + backends.NAMES  # (mjx: a model per plant draw, evaluation only; marse-tune refuses it)
     if s["backend"] not in names:
         _fail("scenario.backend", f"unknown backend {s['backend']!r}", f"use one of {list(names)}")
     if s["backend"] in backends.SAMPLED_ONLY and s["mode"] != "sampled":
@@ -140,7 +140,14 @@ def validate_tuning(cfg: dict) -> dict:
     s["duration"] = _number("scenario.duration", s["duration"], lo=0.0, hi=60.0, lo_open=True)
     s["control_rate"] = _number("scenario.control_rate", s["control_rate"], lo=10.0, hi=1e5)
     s["substeps"] = _number("scenario.substeps", s["substeps"], lo=1, hi=100, integer=True)
-    s["disturbance_sigma"] = _number("scenario.disturbance_sigma", s["disturbance_sigma"], lo=0.0)
+    ds = s["disturbance_sigma"]
+    if isinstance(ds, list):
+        s["disturbance_sigma"] = _range("scenario.disturbance_sigma", ds, lo=0.0)
+    else:
+        s["disturbance_sigma"] = _number("scenario.disturbance_sigma", ds, lo=0.0)
+    s["model_error"] = _number("scenario.model_error", s["model_error"], lo=0.0)
+    if not s["model_error"] < 1:
+        _fail("scenario.model_error", f"{s['model_error']} is not below 1", "give a relative error in [0, 1)")
     s["memory_s"] = _number("scenario.memory_s", s["memory_s"], lo=0.0, lo_open=True, hi=10.0)
     s["nominal_body_mass"] = _number("scenario.nominal_body_mass", s["nominal_body_mass"], lo=0.0)
     s["body_mass"] = _range("scenario.body_mass", s["body_mass"], lo_open=0.0)
@@ -200,7 +207,7 @@ def validate_gains_table(table: dict, where: str = "gains") -> dict:
     out = {}
     for k in GAIN_FIELDS:
         if k not in table:
-            if k == "mu_s":
+            if GAIN_SPECS[k].default is not None:
                 continue
             _fail(f"{where}.{k}", "missing", f"give {k} (one number, or a list of 7)")
         v = table[k]
@@ -208,11 +215,10 @@ def validate_gains_table(table: dict, where: str = "gains") -> dict:
         if len(vals) not in (1, 7):
             _fail(f"{where}.{k}", f"has {len(vals)} values", "give one number or a list of 7 (one per joint)")
         nums = [_number(f"{where}.{k}", x) for x in vals]
-        if k in ("mu", "mu_s"):
-            if any(not (MU_RANGE[0] < x < MU_RANGE[1]) for x in nums):
-                _fail(f"{where}.{k}", f"{v} is outside ({MU_RANGE[0]}, {MU_RANGE[1]})", "choose 0 < mu < 2")
-        elif any(x < 0 for x in nums):
-            _fail(f"{where}.{k}", f"{v} has a negative value", "gains must be >= 0")
+        wrong = GAIN_SPECS[k].check(nums)
+        if wrong:
+            what, _, fix = wrong.partition(": ")
+            _fail(f"{where}.{k}", f"{v} {what}", fix)
         out[k] = nums[0] if len(nums) == 1 else nums
     return out
 

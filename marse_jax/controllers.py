@@ -31,11 +31,13 @@ Paper laws (error e = theta_d - theta, eq 7):
 """
 from __future__ import annotations
 
+import math
 from types import MappingProxyType
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import fractional as fr
 from .params import N_JOINTS
@@ -57,23 +59,80 @@ class Gains(NamedTuple):
 
 
 GAIN_FIELDS = Gains._fields
-GAIN_KEYS = tuple(k for k in GAIN_FIELDS if k != "mu_s")  # a gain file's [gains] (mu_s follows mu unless given)
+
+
+class GainSpec(NamedTuple):
+    """What a gain may be, declared once: its valid values and the map the tuner optimises it in.
+
+    ``transform`` "log": a gain >= 0, tuned as log(v); "logit": a gain inside the open interval
+    ``valid``, tuned as the log-odds of v on ``tune_range`` (a closed sub-interval the map covers
+    without reaching ``valid``'s ends). A new gain is a field of :class:`Gains` and an entry of
+    :data:`GAIN_SPECS`, both here; the config checks, the gain files and the tuner read them."""
+
+    transform: str = "log"
+    valid: tuple = (0.0, math.inf)  # "log": v >= valid[0]; "logit": valid[0] < v < valid[1]
+    tune_range: tuple | None = None  # "logit": the interval the log-odds map covers
+    why: str = "gains must be >= 0"
+    default: object = None  # a gain file may leave it out: None (it must not), a number, or the name of the gain it follows
+
+    def check(self, v) -> str | None:
+        """None, or what is wrong with the values ``v`` (an array)."""
+        v = jnp.asarray(v)  # (concrete, or a tracer of a concrete value: jvp's)
+        lo, hi = self.valid
+        if self.transform == "logit" and bool(jnp.any((v <= lo) | (v >= hi))):
+            return f"outside ({lo:g}, {hi:g}): {self.why}"
+        if self.transform == "log" and bool(jnp.any(v < lo)):
+            return f"has a negative value: {self.why}"
+        return None
+
+    def tunable(self, v) -> bool:
+        """Whether the tuner's map can represent ``v`` (logit: inside tune_range; log: > 0 or 0 as ~1e-12)."""
+        if self.transform != "logit":
+            return True
+        lo, hi = self.tune_range
+        return bool(np.all((np.asarray(v, np.float64) > lo) & (np.asarray(v, np.float64) < hi)))
+
+    def to_unconstrained(self, v):
+        """The tuner's parameter of gain values ``v`` (jnp)."""
+        if self.transform == "logit":
+            lo, hi = self.tune_range
+            x = (v - lo) / (hi - lo)
+            return jnp.log(x) - jnp.log1p(-x)
+        return jnp.log(jnp.maximum(v, 1e-12))
+
+    def from_unconstrained(self, z):
+        """The gain values of the tuner's parameter ``z`` (jnp): the inverse of :meth:`to_unconstrained`."""
+        if self.transform == "logit":
+            lo, hi = self.tune_range
+            return lo + (hi - lo) * jax.nn.sigmoid(z)
+        return jnp.exp(z)
+
+
 MU_RANGE = (0.0, 2.0)  # open: D^{mu+1} then has an order in (1, 3) and D^-mu is an integral
-MU_TUNE_RANGE = (0.05, 1.95)  # the tuner's log-odds map covers this open interval of mu (tuning/loss.py)
+MU_TUNE_RANGE = (0.05, 1.95)  # the tuner's log-odds map covers this open interval of mu
+_ORDER = GainSpec("logit", MU_RANGE, MU_TUNE_RANGE, "D^{mu+1} must stay an order in (1, 3) and D^-mu an integral; choose 0 < mu < 2")
+GAIN_SPECS = {"kp": GainSpec(), "ki": GainSpec(), "kd": GainSpec(), "mu": _ORDER, "alpha": GainSpec(), "lam": GainSpec(),
+              "ks": GainSpec(), "mu_s": _ORDER._replace(default="mu")}  # mu_s follows mu unless given (ambiguity (b))
+assert tuple(GAIN_SPECS) == GAIN_FIELDS
+GAIN_KEYS = tuple(k for k in GAIN_FIELDS if not isinstance(GAIN_SPECS[k].default, str))  # a gain file's [gains], the tunable gains
+FOLLOWERS = {k: s.default for k, s in GAIN_SPECS.items() if isinstance(s.default, str)}  # {gain: the gain it follows}
 
 
 def paper_gains(dtype=jnp.float64) -> Gains:
     """The paper's simulation gains (section 'Simulation results')."""
-    v = dict(kp=150.0, ki=30.0, kd=80.0, mu=1.5, alpha=30.0, lam=15.0, ks=25.0, mu_s=1.5)
-    return Gains(**{k: jnp.full((N_JOINTS,), x, dtype) for k, x in v.items()})
+    v = dict(kp=150.0, ki=30.0, kd=80.0, mu=1.5, alpha=30.0, lam=15.0, ks=25.0)
+    return make_gains(dtype, **v)
 
 
 def make_gains(dtype=jnp.float64, **values) -> Gains:
-    """Gains from keyword values (scalars or 7-vectors); ``mu_s`` defaults to ``mu``."""
+    """Gains from keyword values (scalars or 7-vectors); a gain left out takes its GainSpec default
+    (``mu_s`` follows ``mu``)."""
     unknown = sorted(set(values) - set(GAIN_FIELDS))
     if unknown:
         raise ValueError(f"make_gains: unknown gain(s) {unknown}; the gains are {list(GAIN_FIELDS)}")
-    values.setdefault("mu_s", values.get("mu", 1.5))
+    for k, spec in GAIN_SPECS.items():
+        if k not in values and spec.default is not None and (not isinstance(spec.default, str) or spec.default in values):
+            values[k] = values[spec.default] if isinstance(spec.default, str) else spec.default
     missing = [k for k in GAIN_FIELDS if k not in values]
     if missing:
         raise ValueError(f"make_gains: missing gain(s) {missing}; give every one of {list(GAIN_FIELDS)}")
@@ -472,15 +531,8 @@ def validate_gains(gains: Gains, controller: Controller | None = None) -> Gains:
             raise ValueError(f"gain {k!r} has shape {v.shape}; expected ({N_JOINTS},)")
         if not bool(jnp.all(jnp.isfinite(v))):
             raise ValueError(f"gain {k!r} = {v} contains NaN or inf; give finite values")
-        if k not in ("mu", "mu_s") and bool(jnp.any(v < 0)):
-            raise ValueError(f"gain {k!r} = {v} has a negative entry; gains must be >= 0")
-    for k in ("mu", "mu_s"):
-        v = jnp.asarray(getattr(gains, k))
-        lo, hi = MU_RANGE
-        if bool(jnp.any((v <= lo) | (v >= hi))):
-            raise ValueError(
-                f"gain {k!r} = {v} is outside ({lo:g}, {hi:g}): D^{{mu+1}} must stay an order in (1, 3) and "
-                f"D^-mu an integral; choose {lo:g} < mu < {hi:g}"
-            )
+        wrong = GAIN_SPECS[k].check(v)
+        if wrong:
+            raise ValueError(f"gain {k!r} = {v} {wrong}")
     return gains
 

@@ -24,11 +24,13 @@ calling the family, never by editing one half.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import ArmParams
+from .params import ArmParams, add_human_arm, scale_params
 
 VARYING = ("mass", "com", "inertia", "friction_viscous", "friction_coulomb")
 
@@ -128,3 +130,105 @@ class Drawn:
 def params_of(p) -> ArmParams:
     """The ArmParams of ``p`` (a Drawn's, or ``p`` itself)."""
     return p.params if isinstance(p, Drawn) else p
+
+
+# ---- the draws of a scenario ---------------------------------------------------------------------
+
+
+class Draws(NamedTuple):
+    """Draws of a scenario's person, plant, disturbance and model (stacked: each field (n,) or (n, 2))."""
+
+    body_mass: object  # kg: the person wearing the exoskeleton (anthropometric arm on the links, Winter)
+    friction_scale: object  # the plant's friction, viscous and Coulomb, times this
+    disturbance_sigma: object  # N m: the level of eq 38's E(t)
+    model_error: object  # the controller's model: masses and inertias times (1 + model_error)
+    key: object  # (2,) the noise key of E(t)
+
+
+def _uniform(keys, lo_hi, dtype):
+    """One uniform number per key on [lo, hi], drawn in float64 and rounded to ``dtype``: every dtype
+    gets the same numbers, to rounding. With 64-bit floats off, eager calls (marse-mc's) draw under
+    ``jax.enable_x64``; a traced call with them off draws in float32 (the tuner enables them)."""
+    lo, hi = lo_hi
+    one = lambda wide: jax.vmap(lambda k: jax.random.uniform(k, (), wide, lo, hi))(keys)
+    if jax.config.jax_enable_x64:
+        return one(jnp.float64).astype(dtype)
+    if isinstance(keys, jax.core.Tracer):
+        return one(jnp.float32).astype(dtype)
+    with jax.enable_x64(True):
+        wide = np.asarray(one(jnp.float64))
+    return jnp.asarray(wide.astype(np.dtype(dtype)))
+
+
+def _fill(sc, bm, fs, sig_keys, err_keys, keys, dt):
+    sigma = (_uniform(sig_keys, sc.disturbance_sigma, dt) if sc.sigma_drawn
+             else jnp.full(bm.shape, sc.disturbance_sigma[0], dt))
+    err = (_uniform(err_keys, (-sc.model_error, sc.model_error), dt) if sc.model_error
+           else jnp.zeros(bm.shape, dt))
+    return Draws(bm, fs, sigma, err, keys)
+
+
+def sample(key, n: int, sc) -> Draws:
+    """n draws of the scenario ``sc`` from one key (the tuner's streams: training batches,
+    validation, held-out): body masses and friction scales from split(key, 3)'s first two keys,
+    noise keys split from the third; disturbance levels and model errors, where the scenario draws
+    them, from keys folded out of the third."""
+    kb, kf, kn = jax.random.split(key, 3)
+    dt = sc.dtype
+    bm = _batch_uniform(kb, n, sc.body_mass, dt)
+    fs = _batch_uniform(kf, n, sc.friction_scale, dt)
+    ks, km = jax.random.split(jax.random.fold_in(kn, 1))
+    return _fill(sc, bm, fs, jax.random.split(ks, n), jax.random.split(km, n), jax.random.split(kn, n), dt)
+
+
+def _batch_uniform(key, n, lo_hi, dtype):
+    """(n,) uniform numbers from one key (the tuner's layout), in float64 rounded to ``dtype``."""
+    if jax.config.jax_enable_x64:
+        return jax.random.uniform(key, (n,), jnp.float64, lo_hi[0], lo_hi[1]).astype(dtype)
+    if isinstance(key, jax.core.Tracer):
+        return jax.random.uniform(key, (n,), jnp.float32, lo_hi[0], lo_hi[1]).astype(dtype)
+    with jax.enable_x64(True):
+        wide = np.asarray(jax.random.uniform(key, (n,), jnp.float64, lo_hi[0], lo_hi[1]))
+    return jnp.asarray(wide.astype(np.dtype(dtype)))
+
+
+def sample_indexed(key, index, sc) -> Draws:
+    """The draws ``index`` (integers) of the scenario ``sc``, draw i from fold_in(key, i) (the
+    Monte-Carlo streams: a draw does not depend on how the draws are chunked or sharded): split into
+    body mass, friction scale, disturbance level, model error and noise keys."""
+    ks = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(key, i), 5))(jnp.asarray(index))
+    dt = sc.dtype
+    bm, fs = _uniform(ks[:, 0], sc.body_mass, dt), _uniform(ks[:, 1], sc.friction_scale, dt)
+    sigma = _uniform(ks[:, 2], sc.disturbance_sigma, dt)
+    err = _uniform(ks[:, 3], (-sc.model_error, sc.model_error), dt)
+    return Draws(bm, fs, sigma, err, ks[:, 4])
+
+
+def plant_family(sc) -> Family:
+    """The scenario's plants as a Family of z = (body mass, friction scale):
+    ``scale_params(add_human_arm(sc.robot, z[0]), 1, z[1])``."""
+    mid = lambda r: 0.5 * (r[0] + r[1])
+    return Family(lambda z: scale_params(add_human_arm(sc.robot, z[0]), 1.0, z[1]), 2,
+                  scale=(mid(sc.body_mass), mid(sc.friction_scale)))
+
+
+def model_family(sc) -> Family:
+    """The controller's models as a Family of z = (mass error,): the nominal person's arm with every
+    mass and inertia times (1 + z[0])."""
+    return Family(lambda z: scale_params(add_human_arm(sc.robot, sc.nominal_body_mass), 1.0 + z[0], 1.0), 1,
+                  scale=(max(sc.model_error, 0.1),))
+
+
+def plants(sc, d: Draws, drawn: bool = True):
+    """(plants, models) of the draws ``d`` (stacked). A scenario without model error has one model,
+    ``sc.nominal`` (not stacked). ``drawn``: the plants (and models) as :class:`Drawn` of the
+    scenario's families -- what the Pallas kernels take (they compile the family in and take z per
+    arm); every other backend reads the same numbers from them."""
+    z = jnp.stack([d.body_mass, d.friction_scale], -1)
+    fp = plant_family(sc)
+    plant = fp(z) if drawn else jax.vmap(fp.make)(z)
+    if not sc.model_error:
+        return plant, sc.nominal
+    fm = model_family(sc)
+    e = d.model_error[:, None]
+    return plant, (fm(e) if drawn else jax.vmap(fm.make)(e))

@@ -32,6 +32,9 @@ def _umask() -> int:
 
 
 def _check_parent(path: str, arg: str) -> None:
+    """Prove that the folder of ``path`` can be created and written: create its missing folders,
+    write a temporary file in it, and remove both again (a permission check alone passes for root
+    where the file system refuses, as under /proc)."""
     parent = os.path.dirname(os.path.abspath(path))
     probe = parent
     while not os.path.exists(probe):  # the first ancestor that exists must be a writable folder
@@ -40,6 +43,26 @@ def _check_parent(path: str, arg: str) -> None:
         raise OutputError(f"{arg} {path!r}: {probe!r} is a file, not a folder; choose another path")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise OutputError(f"{arg} {path!r}: the folder {probe!r} is not writable; choose a path you can write")
+    missing = []
+    folder = parent
+    while folder != probe:
+        missing.append(folder)
+        folder = os.path.dirname(folder)
+    try:
+        for folder in reversed(missing):
+            os.mkdir(folder)
+        fd, tmp = tempfile.mkstemp(dir=parent, prefix=".write-probe-")
+        os.close(fd)
+        os.remove(tmp)
+    except OSError as exc:
+        raise OutputError(f"{arg} {path!r}: the folder {parent!r} cannot be {'created' if missing else 'written'} "
+                          f"({exc.strerror}); choose a path you can write") from None
+    finally:
+        for folder in missing:  # leave nothing behind: the run creates them when it writes
+            try:
+                os.rmdir(folder)
+            except OSError:
+                pass
 
 
 def check_file(path: str, arg: str, force: bool = False, suffix: str | None = None) -> None:

@@ -1,4 +1,5 @@
-"""marse-mc: the sharded run equals the unsharded one; the summary is what the draws say."""
+"""marse-mc: the sharded run equals the unsharded one; the summary is what the draws say; each draw's
+scores are the loop's rollout of that draw and the cost's definition evaluated offline on it."""
 import json
 import os
 import subprocess
@@ -13,8 +14,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def _run(out, devices, chunk, extra=()):
     flags = os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}"  # and conftest's codegen flags
     env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
-    cmd = [sys.executable, "-m", "marse_jax.mc", "--seeds", "8", "--duration", "0.1", "--chunk", str(chunk),
-           "--sigma", "0", "3", "--out", str(out), "--no-plots", "--quiet", *extra]
+    cmd = [sys.executable, "-m", "marse_jax.cli.mc", "--seeds", "8", "--duration", "0.1", "--chunk", str(chunk),
+           "--disturbance-sigma", "0", "3", "--out", str(out), "--no-plots", "--quiet", *extra]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     return json.loads((out / "summary.json").read_text()), np.load(out / "draws.npz")
@@ -26,7 +27,7 @@ def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     four, d4 = _run(tmp_path / "four", 4, 1)  # 2 chunks of 4, one draw per device
     assert one["timing"]["devices"] == 1 and four["timing"]["devices"] == 4
     # Same draws (they depend on the draw index only) ...
-    for k in ("draw_body_mass", "draw_sigma", "draw_model_error", "draw_key"):
+    for k in ("draw_body_mass", "draw_disturbance_sigma", "draw_model_error", "draw_key"):
         np.testing.assert_array_equal(d1[k], d4[k])
     # ... and the same per-draw results. Not bitwise: XLA may vectorise a batch of 3 and a batch
     # of 1 differently (fused multiply-adds), so rounding differs; 1e-9 relative is far below any
@@ -60,16 +61,21 @@ def test_sharded_over_4_host_devices_equals_one_device(tmp_path):
     (["--backend", "pallas", "--mode", "continuous"], "--backend"),
     (["--backend", "fused"], "--backend"),
     (["--gains", "/nonexistent.toml"], "does not exist"),
-    (["--nominal-mass", "-5"], "--nominal-mass"),
+    (["--nominal-body-mass", "-5"], "--nominal-body-mass"),
     (["--control-rate", "0"], "--control-rate"),
     (["--substeps", "0"], "--substeps"),
-    (["--memory", "0"], "--memory"),
-    (["--duration", "1e9"], "GiB"),
+    (["--memory-s", "0"], "--memory-s"),
+    (["--disturbance-sigma", "2", "1"], "--disturbance-sigma"),
+    (["--duration", "1e9"], "--duration"),
+    (["--duration", "60", "--chunk", "100000"], "GiB"),
+    (["--out", "/proc/marse/mc"], "cannot be created"),
 ])
 def test_bad_arguments_are_refused_and_nothing_written(tmp_path, capsys, args, key):
-    from marse_jax import mc
+    from marse_jax.cli import mc
 
     out = tmp_path / "mc"
+    if "/proc/marse/mc" in args and not os.path.isdir("/proc/self"):
+        pytest.skip("no /proc here")
     with pytest.raises(SystemExit) as exc:
         mc.main(["--out", str(out), *args])
     assert exc.value.code == 2
@@ -78,7 +84,7 @@ def test_bad_arguments_are_refused_and_nothing_written(tmp_path, capsys, args, k
 
 
 def test_an_existing_output_folder_is_kept_unless_forced(tmp_path, capsys):
-    from marse_jax import mc
+    from marse_jax.cli import mc
 
     out = tmp_path / "mine"
     out.mkdir()
@@ -91,23 +97,29 @@ def test_an_existing_output_folder_is_kept_unless_forced(tmp_path, capsys):
     assert os.listdir(out) == ["summary.json"] and (out / "summary.json").read_text() == "my summary"
 
 
-def test_float32_and_float64_runs_draw_the_same_plants():
-    """The same seed gives the same draws in either precision (to float32 rounding), so the two can
-    be compared draw for draw; the tuner's draws likewise (tuning.loss.draw)."""
-    import jax.numpy as jnp
+def test_float32_and_float64_runs_draw_the_same_plants(tmp_path):
+    """The same seed gives the same people, frictions, disturbance levels and model errors in either
+    precision, to float32 rounding, from the command (float32 runs with 64-bit floats off, where the
+    widest float JAX would draw in is float32), and the tuner's draws likewise."""
+    import jax
 
-    from marse_jax import mc
     from marse_jax import config as TC
     from tuning import loss as L
 
-    ranges = {"body_mass": (50.0, 110.0), "friction_scale": (0.5, 1.5), "sigma": (0.0, 2.0), "model_error": 0.2}
-    a = mc.sample_draws(3, np.arange(16), ranges, jnp.float32)
-    b = mc.sample_draws(3, np.arange(16), ranges, jnp.float64)
-    for k in ("body_mass", "friction_scale", "sigma", "model_error"):
-        np.testing.assert_allclose(np.asarray(getattr(a, k), np.float64), np.asarray(getattr(b, k)), rtol=1e-6, err_msg=k)
+    got = {}
+    for dtype in ("float32", "float64"):
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        env.pop("JAX_ENABLE_X64", None)
+        cmd = [sys.executable, "-m", "marse_jax.cli.mc", "--gains", "configs/tune_init.toml", "--seeds", "4", "--duration", "0.05",
+               "--dtype", dtype, "--out", str(tmp_path / dtype), "--no-plots", "--quiet"]
+        p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-3000:]
+        got[dtype] = np.load(tmp_path / dtype / "draws.npz")
+    assert got["float32"]["draw_body_mass"].dtype == np.float32
+    for k in ("draw_body_mass", "draw_friction_scale", "draw_disturbance_sigma", "draw_model_error"):
+        np.testing.assert_allclose(got["float32"][k].astype(np.float64), got["float64"][k], rtol=1e-6, err_msg=k)
+    np.testing.assert_array_equal(got["float32"]["draw_key"], got["float64"]["draw_key"])
     cfg = TC.validate_tuning({})
-    import jax
-
     d32 = L.draw(jax.random.PRNGKey(5), 8, L.make_scenario(cfg, dtype="float32"))[2]
     d64 = L.draw(jax.random.PRNGKey(5), 8, L.make_scenario(cfg, dtype="float64"))[2]
     for k in d64:
@@ -115,18 +127,19 @@ def test_float32_and_float64_runs_draw_the_same_plants():
 
 
 def test_config_evaluates_the_scenario_it_names(tmp_path):
-    """marse-mc --config configs/default.toml: each draw's rollout is the tuning scenario's rollout
-    of that draw (the loop, integrator, GL options, disturbance level, nominal model with no mass
-    error): its RMSE and peak torque equal those of tuning.loss's scenario rolled out here on the
-    plant of the draw's body mass and friction scale with the draw's noise key (1e-9). A flag given
-    with --config overrides the file's key (--substeps 2)."""
+    """marse-mc --config configs/default.toml: each draw's scores are, from first principles, those
+    of that draw: the loop rolled out here (marse_jax.loop.rollout, the tuning scenario's loop,
+    integrator, GL options, disturbance level) on the plant of the draw's body mass and friction
+    scale (params.add_human_arm, scale_params) with the draw's noise key, and the cost of the
+    docs' definition evaluated in NumPy on that trajectory: tracking (1/7) sum_j mean_t e_j^2 / s_j^2,
+    chattering w sum |du| / T, workspace w mean_t sum_j excursion^2. A flag given with --config
+    overrides the file's key of the same name (--substeps 2)."""
     import jax
     import jax.numpy as jnp
 
     import marse_jax as mj
     from marse_jax import config as C
-    from marse_jax import mc
-    from tuning import loss as L
+    from marse_jax.cli import mc
 
     jax.config.update("jax_enable_x64", True)
     out = tmp_path / "mc"
@@ -134,33 +147,45 @@ def test_config_evaluates_the_scenario_it_names(tmp_path):
     mc.main(["--config", "configs/default.toml", "--gains", gains, "--seeds", "3", "--duration", "0.3",
              "--out", str(out), "--no-plots", "--quiet"])
     summary, d = json.loads((out / "summary.json").read_text()), np.load(out / "draws.npz")
-    st = summary["setup"]
+    st = summary["setup"]["scenario"]
     assert (st["integrator"], st["substeps"], st["gl_block"], st["memory_s"], st["unroll"]) == ("euler", 1, 64, 0.25, 4), st
-    np.testing.assert_array_equal(d["draw_sigma"], 0.5)
+    np.testing.assert_array_equal(d["draw_disturbance_sigma"], 0.5)
     np.testing.assert_array_equal(d["draw_model_error"], 0.0)
 
-    cfg = C.validate_tuning({**C.load_toml("configs/default.toml"), "scenario": {**C.load_toml("configs/default.toml")["scenario"],
-                                                                                  "duration": 0.3}})
-    sc = L.make_scenario(cfg)
+    loss = C.DEFAULTS["loss"]
+    robot = mj.etsmarse_params()
+    nominal = mj.add_human_arm(robot, 75.0)
     g = mj.make_gains(**C.load_gain_file(gains)[1])
-    def one(b, f, key):
-        plant = mj.scale_params(mj.add_human_arm(sc.robot, b), 1.0, f)
-        tr = mj.rollout(plant, sc.nominal, sc.controller, g, sc.reference, sc.duration, key, cfg=sc.loop,
-                        options=sc.options, q0=sc.reference(jnp.asarray(0.0))[0], backend=sc.backend)
-        return mj.compute_metrics(tr)
+    ref = mj.references.hand_to_mouth()
+    loop = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=0.5, integrator="euler", unroll=4)
 
-    m = jax.jit(jax.vmap(one))(jnp.asarray(d["draw_body_mass"]), jnp.asarray(d["draw_friction_scale"]), jnp.asarray(d["draw_key"]))
+    def one(b, f, key):
+        plant = mj.scale_params(mj.add_human_arm(robot, b), 1.0, f)
+        return mj.rollout(plant, nominal, mj.get_controller("NCFPIDSMC"), g, ref, 0.3, key, cfg=loop,
+                          options=mj.ControlOptions(memory_s=0.25, gl_block=64), q0=ref(jnp.asarray(0.0))[0], backend="native")
+
+    tr = jax.jit(jax.vmap(one))(jnp.asarray(d["draw_body_mass"]), jnp.asarray(d["draw_friction_scale"]), jnp.asarray(d["draw_key"]))
+    m = jax.vmap(mj.compute_metrics)(tr)
     np.testing.assert_allclose(d["rmse"], m["rmse"], rtol=1e-9)
     np.testing.assert_allclose(d["peak_torque"], m["peak_torque"], rtol=1e-9)
+    e, u, q = (np.asarray(x) for x in (tr.e, tr.u, tr.q))
+    s = np.asarray(loss["tracking_scale"])
+    tracking = loss["tracking_weight"] * np.mean(np.mean(e**2, axis=1) / s**2, axis=1)
+    chatter = loss["chattering_weight"] * np.abs(np.diff(u, axis=1)).sum(axis=(1, 2)) / 0.3
+    over = np.maximum(q - np.asarray(robot.q_max), 0) ** 2 + np.maximum(np.asarray(robot.q_min) - q, 0) ** 2
+    workspace = loss["workspace_weight"] * over.sum(axis=2).mean(axis=1)
+    np.testing.assert_allclose(d["terms"][:, 0], tracking, rtol=1e-9)
+    np.testing.assert_allclose(d["terms"][:, 2], chatter, rtol=1e-9)
+    np.testing.assert_allclose(d["cost"], tracking + chatter + workspace, rtol=1e-9)
 
-    args = mc._settle(mc._parse(["--config", "configs/default.toml", "--substeps", "2"]))
-    assert (args.substeps, args.integrator, args.unroll) == (2, "euler", 4)
+    cfg, _, _ = mc.settle(mc._parse(["--config", "configs/default.toml", "--substeps", "2"]))
+    assert (cfg["scenario"]["substeps"], cfg["scenario"]["integrator"], cfg["scenario"]["unroll"]) == (2, "euler", 4)
 
 
 def test_config_errors_name_the_key(tmp_path, capsys):
     """A bad --config value is refused naming the config key, and a gain file of another controller
     than the scenario's is refused; nothing is written."""
-    from marse_jax import mc
+    from marse_jax.cli import mc
 
     bad = tmp_path / "bad.toml"
     bad.write_text('[scenario]\nintegrator = "rk5"\n')
@@ -177,6 +202,6 @@ def test_config_errors_name_the_key(tmp_path, capsys):
         assert exc.value.code == 2 and key in err, err
         assert not out.exists()
     # the config's mode overridden: its integrator gives way to the continuous step, and "auto" waits
-    # for the final mode (resolved in main, after the XLA flags are set)
-    args = mc._settle(mc._parse(["--config", "configs/default.toml", "--mode", "continuous"]))
-    assert (args.mode, args.integrator, args.backend) == ("continuous", "rk4", "auto")
+    # for the final mode (resolved when the scenario is built, after the XLA flags are set)
+    cfg, _, _ = mc.settle(mc._parse(["--config", "configs/default.toml", "--mode", "continuous"]))
+    assert (cfg["scenario"]["mode"], cfg["scenario"]["integrator"], cfg["scenario"]["backend"]) == ("continuous", "rk4", "auto")

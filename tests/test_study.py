@@ -89,7 +89,7 @@ def _check_marse_mc_reproduces_its_rows(out, summary, tmp_path):
     errors of the difference."""
     for name, seed, exact in (("SMC", 3, True), ("PID", 4, False)):
         row = summary["controllers"][name]
-        p = _cli("marse_jax.mc", "--config", str(out / "scenario.toml"), "--gains", str(out / "gains" / f"{name}.toml"),
+        p = _cli("marse_jax.cli.mc", "--config", str(out / "scenario.toml"), "--gains", str(out / "gains" / f"{name}.toml"),
                  "--seeds", "6", "--seed", str(seed), "--chunk", "3", "--no-plots", "--quiet", "--out", str(tmp_path / name))
         assert p.returncode == 0, p.stderr[-3000:]
         m = S.scalar_metrics(dict(np.load(tmp_path / name / "draws.npz")))
@@ -168,7 +168,8 @@ def test_claims_follow_their_definitions():
     ('init.PID="tune_init_smc.toml"', "init.PID"),
     ("stress.model_error.model_error=1.5", "stress.model_error.model_error"),
     ("stress.model_error.wind=3.0", "stress.model_error.wind"),
-    ("stress.nominal.sigma=[1.0, 2.0]", "stress.nominal"),
+    ("stress.nominal.disturbance_sigma=[1.0, 2.0]", "stress.nominal"),
+    ("stress.model_error.disturbance_sigma=[2.0, 1.0]", "stress.model_error.disturbance_sigma"),
     ("train.steps=-1", "train.steps"),
     ("study.color=1", "study.color"),
     ("study.seed=1", "study.seed"),  # a tuning seed: the evaluation draws would repeat its training plants
@@ -208,27 +209,33 @@ def test_an_independent_loop_ranks_the_study_gains_as_the_study_does(tmp_path):
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from marse_jax import mc, mjcf
-    from marse_jax.config import load_gain_file
+    from marse_jax import draws as D
+    from marse_jax import mjcf
+    from marse_jax import montecarlo as MC
+    from marse_jax.config import load_gain_file, validate_tuning
+    from marse_jax.controllers import get_controller, make_gains
     from marse_jax.loop import LoopConfig, _noise_table
+    from marse_jax.scenario import make_scenario
 
     sys.path.insert(0, os.path.dirname(__file__))
     import independent_study as ind
 
     K, study_dir = 4, os.path.join(ROOT, "results", "study")
     summary = json.load(open(os.path.join(study_dir, "summary.json")))
-    settings = mc.settings_of_scenario(summary["setup"]["scenario"])
-    settings.pop("controller")
-    settings["backend"] = "native"
+    scenario = {**summary["setup"]["scenario"], "backend": "native"}
+    scenario.pop("controller", None)
+    cfg = validate_tuning({"scenario": scenario})
+    settings = cfg["scenario"]
     gain_files = sorted(os.path.join(study_dir, "gains", f) for f in os.listdir(os.path.join(study_dir, "gains")))
-    setup, ranges, dtype = mc.make_setup(settings, "PID", load_gain_file(gain_files[0])[1])
-    draws = mc.sample_draws(summary["setup"]["study"]["seed"], np.arange(K), ranges, dtype)
-    plant, nominal = mc._plants(setup.robot, draws, setup.nominal_mass)
+    sc = make_scenario(cfg)
+    draws = MC.draws_of(sc, summary["setup"]["study"]["seed"], np.arange(K))
+    plant, nominal = D.plants(sc, draws, drawn=False)
+    nominal = jax.tree.map(lambda x: x[None], nominal)  # one model for every draw (no model error)
     h, N = 1.0 / settings["control_rate"], int(round(settings["duration"] * settings["control_rate"]))
     R = jax.vmap(setup.reference)(jnp.arange(N) * h)
     ref = tuple(np.asarray(x) for x in R)
     take = lambda tree, i: jax.tree.map(lambda x: np.asarray(x[i]), tree)
-    meta = {"h": h, "steps": N, "sigma": settings["sigma"][0], "memory_s": settings["memory"],
+    meta = {"h": h, "steps": N, "sigma": settings["disturbance_sigma"], "memory_s": settings["memory_s"],
             "nominal_friction_viscous": take(nominal, 0).friction_viscous, "nominal_friction_coulomb": take(nominal, 0).friction_coulomb}
     (tmp_path / "nominal.xml").write_text(mjcf.to_mjcf(take(nominal, 0)))
     nom = ind.Dyn(str(tmp_path / "nominal.xml"))
@@ -242,8 +249,8 @@ def test_an_independent_loop_ranks_the_study_gains_as_the_study_does(tmp_path):
     ours, theirs = {}, {}
     for path in gain_files:
         name, table = load_gain_file(path)
-        s, _, _ = mc.make_setup(settings, name, table)
-        ours[name] = mc.run(s, K, summary["setup"]["study"]["seed"], ranges, K, progress=False, dtype=dtype)[0]["rmse"]
+        s = make_scenario(cfg, controller=get_controller(name))
+        ours[name] = MC.run(s, make_gains(**table), K, summary["setup"]["study"]["seed"], K, progress=False)[0]["rmse"]
         _, g = ind.load_gains(path)
         theirs[name] = np.array([ind.simulate(name, g, plants[i], nom, infos[i], ref, noise[i], meta)["rmse"] for i in range(K)])
     for name in ("CTPD", "SMC"):

@@ -230,7 +230,7 @@ def test_a_missing_compiler_is_one_line_of_warning(tmp_path):
     import subprocess
     import sys
 
-    code = "from tuning.loss import resolve_backend as r; print(r('auto', 'sampled').name, r('auto', 'sampled').name)"
+    code = "from marse_jax.scenario import resolve_backend as r; print(r('auto', 'sampled').name, r('auto', 'sampled').name)"
     env = {**os.environ, "CXX": "no-such-compiler", "MARSE_JAX_CACHE": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

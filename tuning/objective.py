@@ -5,10 +5,11 @@ of ``benchmarks/tuner_vs_baselines.py`` minimise.
     obj.loss(obj.theta0, jax.random.PRNGKey(0))          # one training batch's loss
     jax.grad(obj.loss)(obj.theta0, key)                  # its gradient, (49,)
     obj.evaluate(theta, obj.heldout_key, 64)             # held-out per-rollout costs
+    obj.scores(mj.paper_gains(), obj.heldout_key, 64)    # held-out per-draw costs, terms, metrics of any gains
     obj.gains(theta)                                     # {"kp": (7,), ...}: a gain file's [gains]
 
 ``theta`` is a 1-D vector in the optimiser's space (tuning/loss.py): the log of every tuned positive
-gain and the log-odds of mu on (MU_LO, MU_HI), per joint or one per gain (``train.per_joint``), in
+gain and the log-odds of mu on its tuning range (controllers.GAIN_SPECS), per joint or one per gain (``train.per_joint``), in
 the order of ``train.tune``. Untuned gains are the initial gain file's.
 """
 from __future__ import annotations
@@ -21,13 +22,13 @@ import numpy as np
 
 import marse_jax as mj
 from marse_jax import config as C
+from marse_jax import draws as D
+from marse_jax import evaluation as E
+from marse_jax import streams
 from marse_jax.controllers import GAIN_KEYS, Controller
-from marse_jax.gradients import Whole
+from marse_jax.scenario import Scenario, make_scenario
 from marse_jax.sharding import vmap_sharded
 from tuning import loss as L
-
-HELDOUT_FOLD = 10**6  # held-out keys: fold_in(PRNGKey(train.seed), HELDOUT_FOLD); training steps use folds 0 .. steps - 1
-
 
 class Objective(NamedTuple):
     """A tuning problem in a flat parameter space (module docstring)."""
@@ -35,12 +36,13 @@ class Objective(NamedTuple):
     theta0: jax.Array  # (P,) the initial gains' parameters
     loss: Callable  # (theta, key, phi=None) -> scalar: one training batch (train.seeds draws), tanh(s / phi); phi None: train.phi_end
     loss_and_aux: Callable  # (theta, key, phi) -> (loss, (per-rollout costs, number diverged))
-    evaluate: Callable  # (theta, key, n) -> (n,) float64 per-rollout costs, exact sign, exact plant; diverged: L.DIVERGED_COST
+    evaluate: Callable  # (theta, key, n) -> (n,) float64 per-rollout costs, exact sign, exact plant; diverged: DIVERGED_COST
     population: Callable  # (thetas (m, P), key, n) -> (m, n): every candidate on the same n draws (common random numbers), as evaluate
+    scores: Callable  # (gains, key, n) -> {name: (n, ...)} per-draw scores (marse_jax.evaluation.scores) of any Gains, as evaluate
     gains: Callable  # theta -> {name: (7,) array} for every gain (a gain file's [gains] table)
     theta: Callable  # {name: number or (7,)} -> theta (untuned names must equal the initial ones' or are ignored)
-    heldout_key: jax.Array  # the key of the held-out draws (disjoint from the training keys)
-    scenario: L.Scenario  # the training rollouts' scenario
+    heldout_key: jax.Array  # the key of the held-out draws (disjoint from the training keys: marse_jax.streams)
+    scenario: Scenario  # the training rollouts' scenario
     base: mj.Gains  # the initial gains
 
 
@@ -49,11 +51,26 @@ def _layout(tune, per_joint):
     return [(k, size) for k in tune]
 
 
+def check_trainable(cfg: dict) -> None:
+    """Refuse a scenario the tuner cannot train on, naming the key (ConfigError)."""
+    s = cfg["scenario"]
+    if s["backend"] == "mjx":
+        raise C.ConfigError("config key 'scenario.backend': 'mjx' needs a MuJoCo model per plant draw, which marse-mc and "
+                            "marse-study build for evaluation only; tune with 'auto', 'native', 'ffi' or 'pallas'")
+    if isinstance(s["disturbance_sigma"], list) and s["disturbance_sigma"][0] != s["disturbance_sigma"][1]:
+        raise C.ConfigError("config key 'scenario.disturbance_sigma': the tuner trains at one disturbance level; give one "
+                            "number (marse-mc and marse-study's stress sets evaluate ranges of levels)")
+    if s["model_error"]:
+        raise C.ConfigError("config key 'scenario.model_error': the tuner trains with the scenario's nominal model; set it to 0 "
+                            "(marse-mc and marse-study's stress sets evaluate model errors)")
+
+
 def make_objective(config, init: dict | None = None, controller: Controller | None = None) -> Objective:
     """The objective of a tuning config: a path, or a dict (validated here; a validated one passes
     unchanged). ``init``: the initial gains' table (default: the config's ``train.init`` file).
     ``controller``: a controller value to tune instead of the one ``scenario.controller`` names
-    (a variant of it, e.g. ``NCFPIDSMC._replace(...)``, with the same gains)."""
+    (a variant of it, e.g. ``NCFPIDSMC._replace(...)``, with the same gains); the training, the
+    validation and the held-out evaluation all roll it out."""
     if isinstance(config, (str, bytes)) or hasattr(config, "__fspath__"):
         path = C.find_config(str(config))
         cfg = C.validate_tuning(C.load_toml(path))
@@ -63,10 +80,9 @@ def make_objective(config, init: dict | None = None, controller: Controller | No
         cfg = C.validate_tuning(config)
         if init is None:
             init = C.load_gain_file(cfg["train"]["init"])[1]
+    check_trainable(cfg)
     t = cfg["train"]
-    sc = L.make_scenario(cfg)
-    if controller is not None:
-        sc = sc._replace(controller=controller)
+    sc = make_scenario(cfg, controller=controller)
     base = mj.make_gains(dtype=jnp.dtype(cfg["scenario"]["dtype"]), **init)
     mj.validate_gains(base)
     layout = _layout(t["tune"], t["per_joint"])
@@ -91,28 +107,35 @@ def make_objective(config, init: dict | None = None, controller: Controller | No
     def loss(theta, key, phi=None):
         return loss_and_aux(theta, key, jnp.asarray(phi_end if phi is None else phi))[0]
 
-    sc64 = L.make_scenario(cfg, dtype="float64")._replace(controller=sc.controller)  # held-out rollouts in float64 whatever the training dtype
-    sc64 = sc64._replace(loop=sc64.loop._replace(gradient=Whole()))  # forward only: no checkpoints
+    sc64 = make_scenario(cfg, dtype="float64", controller=sc.controller)  # evaluations in float64 whatever the training dtype
     base64 = mj.make_gains(dtype=jnp.float64, **init)
+
+    def score(gains, d):
+        plants, nominal = D.plants(sc64, d)
+        return vmap_sharded(lambda g, dd, p: E.score_draw(sc64, g, dd, p, nominal), d, plants, consts=gains)
+
+    @jax.jit(static_argnums=2)
+    def scores(gains, key, n):
+        return score(jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), gains), D.sample(key, n, sc64))
 
     @jax.jit(static_argnums=2)
     def evaluate(theta, key, n):
         gains = L.from_theta(unflatten(jnp.asarray(theta, jnp.float64)), base64)
-        plants, keys, _ = L.draw(key, n, sc64)
-        return vmap_sharded(lambda g, p, k: L.rollout_cost(g, p, k, sc64, exact_sign=True)[0], plants, keys, consts=gains)
+        return score(gains, D.sample(key, n, sc64))["cost"]
 
     @jax.jit(static_argnums=2)
     def population(thetas, key, n):
         m = thetas.shape[0]
-        plants, keys, _ = L.draw(key, n, sc64)
+        d = D.sample(key, n, sc64)
+        plants, nominal = D.plants(sc64, d)
         rep = lambda x: jnp.broadcast_to(x[None], (m,) + x.shape).reshape((m * n,) + x.shape[1:])
-        plants, keys = jax.tree.map(rep, (plants, keys))
+        d, plants = jax.tree.map(rep, (d, plants))
         th = jnp.repeat(jnp.asarray(thetas, jnp.float64), n, axis=0)
 
-        def one(_, t, p, k):
-            return L.rollout_cost(L.from_theta(unflatten(t), base64), p, k, sc64, exact_sign=True)[0]
+        def one(_, t, dd, p):
+            return E.score_draw(sc64, L.from_theta(unflatten(t), base64), dd, p, nominal)["cost"]
 
-        return vmap_sharded(one, th, plants, keys).reshape(m, n)
+        return vmap_sharded(one, th, d, plants).reshape(m, n)
 
     def gains(theta):
         g = L.from_theta(unflatten(theta), base)
@@ -122,9 +145,8 @@ def make_objective(config, init: dict | None = None, controller: Controller | No
         g = mj.make_gains(dtype=base.kp.dtype, **{**{k: getattr(base, k) for k in GAIN_KEYS}, **table})
         return flatten(L.to_theta(g, t["tune"], t["per_joint"]))
 
-    key = jax.random.fold_in(jax.random.PRNGKey(t["seed"]), HELDOUT_FOLD)
-    return Objective(theta0=theta0, loss=loss, loss_and_aux=loss_and_aux, evaluate=evaluate, population=population, gains=gains, theta=to_theta,
-                     heldout_key=key, scenario=sc, base=base)
+    return Objective(theta0=theta0, loss=loss, loss_and_aux=loss_and_aux, evaluate=evaluate, population=population, scores=scores,
+                     gains=gains, theta=to_theta, heldout_key=streams.key("held-out", t["seed"]), scenario=sc, base=base)
 
 
 def as_table(gains: dict) -> dict:

@@ -43,21 +43,22 @@ import tomllib
 import jax
 import numpy as np
 
-from marse_jax import backends
-from marse_jax import mc
+from marse_jax import evaluation as E
+from marse_jax import montecarlo as MC
+from marse_jax import streams
 from marse_jax.config import ConfigError, apply_overrides, find_config, gain_file_text, load_gain_file, load_toml, toml_value, validate_tuning
-from marse_jax.controllers import CONTROLLERS, MU_TUNE_RANGE, make_gains
+from marse_jax.controllers import CONTROLLERS, GAIN_SPECS, get_controller, make_gains
+from marse_jax.scenario import make_scenario
 from marse_jax.outputs import OutputError, check_folder, staged_folder, write_file
 from marse_jax.sharding import cpu_codegen_flags, use_all_cpu_cores
 from tuning.loss import DIVERGED_COST
 from tuning.objective import as_table, make_objective
 from tuning.tune import Tuner
 
-VALIDATION_FOLD = 4 * 10**6  # validation draws: fold_in(PRNGKey(study.seed), VALIDATION_FOLD) (training: folds of train.seed < 10**6; held-out 10**6)
 TUNING_SECTIONS = ("scenario", "loss", "train")
 STUDY_DEFAULTS = {"tuning": "default.toml", "controllers": list(CONTROLLERS), "tuning_seeds": [0, 1, 2], "validation_draws": 256,
                   "test_draws": 1000, "test_draws_gpu": 10000, "stress_draws": 500, "stress_draws_gpu": 5000, "seed": 100, "chunk": 64}
-STRESS_KEYS = ("body_mass", "friction_scale", "sigma", "model_error", "nominal_mass", "control_rate")
+STRESS_KEYS = ("body_mass", "friction_scale", "disturbance_sigma", "model_error", "nominal_body_mass", "control_rate")  # scenario keys
 
 
 # ---- configuration --------------------------------------------------------------------------------
@@ -90,30 +91,20 @@ def _set(doc: dict, item: str) -> None:
     node[path[-1]] = parsed
 
 
-def _check_stress(name, table, scenario):
+def _check_stress(name, table, cfg):
+    """A stress set's validated config: the scenario's with the set's keys over it (the one schema,
+    errors naming ``stress.NAME.KEY``)."""
     if name == "nominal" or not name.replace("_", "").isalnum():
         _fail(f"stress.{name}", "not a usable set name", "use letters, digits and _ (not 'nominal': the scenario's own set)")
     if not isinstance(table, dict) or not table:
         _fail(f"stress.{name}", f"expected a table of settings, got {table!r}", f"give one or more of {list(STRESS_KEYS)}")
-    for k, v in table.items():
-        key = f"stress.{name}.{k}"
+    for k in table:
         if k not in STRESS_KEYS:
-            _fail(key, "unknown key", f"a stress set overrides {list(STRESS_KEYS)}")
-        if k in ("body_mass", "friction_scale", "sigma"):
-            ok = (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-                  and all(np.isfinite(v)) and 0 <= v[0] <= v[1] and (k != "body_mass" or v[0] > 0))
-            if not ok:
-                _fail(key, f"{v!r}", "give [low, high] with 0 <= low <= high (a body mass > 0 kg)")
-            table[k] = [float(x) for x in v]
-        else:
-            lo, hi = {"model_error": (0.0, 1.0), "nominal_mass": (0.0, 1e3), "control_rate": (10.0, 1e5)}[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo <= v < hi) or (k != "model_error" and v <= lo):
-                _fail(key, f"{v!r}", {"model_error": "give a relative error in [0, 1)", "nominal_mass": "give a body mass in kg, > 0",
-                                      "control_rate": "give a controller rate >= 10 Hz"}[k])
-            table[k] = float(v)
-    rate = table.get("control_rate", scenario["control_rate"])
-    if scenario["duration"] * rate < 10:
-        _fail(f"stress.{name}.control_rate", f"{rate:g} Hz gives fewer than 10 control periods in {scenario['duration']:g} s", "raise it")
+            _fail(f"stress.{name}.{k}", "unknown key", f"a stress set overrides the scenario keys {list(STRESS_KEYS)}")
+    try:
+        return validate_tuning({"scenario": {**cfg["scenario"], **table}, "loss": cfg["loss"]})
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("config key 'scenario.", f"config key 'stress.{name}.", 1)) from None
 
 
 def load_study(path: str, settings=()) -> dict:
@@ -173,10 +164,11 @@ def load_study(path: str, settings=()) -> dict:
             ctrl, table = load_gain_file(file)
             if ctrl != name:
                 _fail(f"init.{name}", f"{f} holds gains of {ctrl}", f"give a gain file of {name}")
-            lo, hi = MU_TUNE_RANGE
-            if "mu" in CONTROLLERS[name].uses and any(not lo < float(x) < hi for x in np.ravel(table["mu"])):
-                _fail(f"init.{name}", f"{f}: gains.mu = {table['mu']} is outside ({lo:g}, {hi:g}), the range the tuner can represent",
-                      f"start from {lo:g} < mu < {hi:g}")
+            for k in CONTROLLERS[name].uses:
+                if not GAIN_SPECS[k].tunable(table[k]):
+                    lo, hi = GAIN_SPECS[k].tune_range
+                    _fail(f"init.{name}", f"{f}: gains.{k} = {table[k]} is outside ({lo:g}, {hi:g}), the range the tuner can represent",
+                          f"start from {lo:g} < {k} < {hi:g}")
             starts[name].append((f, table))
         cfg = {**raw, "scenario": {**raw.get("scenario", {}), "controller": name},
                "train": {**raw.get("train", {}), "init": files[0], "tune": list(CONTROLLERS[name].uses), "seed": seeds[0]}}
@@ -185,17 +177,18 @@ def load_study(path: str, settings=()) -> dict:
     stress = doc.get("stress", {})
     if not isinstance(stress, dict):
         _fail("stress", f"expected tables [stress.NAME], got {stress!r}", "write [stress.NAME] tables of settings")
-    scenario = configs[names[0]]["scenario"]
+    any_cfg = configs[names[0]]
+    sets = {"nominal": validate_tuning({"scenario": any_cfg["scenario"], "loss": any_cfg["loss"]})}
     for name, table in stress.items():
-        _check_stress(name, table, scenario)
-    for name, table in {"nominal": {}, **stress}.items():  # marse-mc's memory preflight, per evaluation set
-        rate = table.get("control_rate", scenario["control_rate"])
-        need, have = mc.chunk_memory(st["chunk"], scenario["duration"], rate, scenario["memory_s"], scenario["dtype"])
+        sets[name] = _check_stress(name, table, any_cfg)
+    for name, cfg in sets.items():  # marse-mc's memory preflight, per evaluation set
+        sc = cfg["scenario"]
+        need, have = MC.chunk_memory(st["chunk"], sc["duration"], sc["control_rate"], sc["memory_s"], sc["dtype"])
         if need > 0.5 * have:
             _fail("study.chunk", f"{st['chunk']} draws per chunk of the set {name!r} need ~{need / 2**30:.1f} GiB, more than half of "
                   f"this machine's {have / 2**30:.0f} GiB", "lower study.chunk or the set's control_rate")
     return {"study": st, "init": {n: starts[n][0][0] for n in names}, "starts": starts, "stress": stress, "configs": configs,
-            "tables": tables, "tuning_path": tuning_path, "path": path}
+            "tables": tables, "tuning_path": tuning_path, "path": path, "sets": sets}
 
 
 def choose_start(study: dict, name: str, n_val: int, val_key, say) -> dict:
@@ -217,11 +210,9 @@ def choose_start(study: dict, name: str, n_val: int, val_key, say) -> dict:
 
 
 def eval_sets(study: dict) -> dict:
-    """{set name: marse-mc settings}: "nominal" (the scenario's own draws) and each stress set."""
-    any_cfg = next(iter(study["configs"].values()))
-    base = mc.settings_of_scenario(any_cfg["scenario"])
-    base.pop("controller")
-    return {"nominal": base, **{n: {**base, **t} for n, t in study["stress"].items()}}
+    """{set name: validated config}: "nominal" (the scenario's own draws) and each stress set (the
+    scenario with the set's keys over it)."""
+    return study["sets"]
 
 
 # ---- tuning and evaluation ----------------------------------------------------------------------------
@@ -302,21 +293,19 @@ def evaluate(study, tuned, sizes, say):
     where they are the law's selected gains."""
     st = study["study"]
     out = {}
-    for set_name, settings in eval_sets(study).items():
+    for set_name, cfg in eval_sets(study).items():
         n = sizes[set_name]
-        settings = {**settings, "backend": backends.auto(settings["mode"]) if settings["backend"] == "auto" else settings["backend"]}
         out[set_name] = {}
         for name in st["controllers"]:
             t0 = time.perf_counter()
             runs = tuned[name]["runs"]
-            setup, ranges, dtype = mc.make_setup(settings, name, runs[st["tuning_seeds"][0]]["gains"])
-            fn = mc.make_chunk_fn(setup)
+            sc = make_scenario(cfg, controller=get_controller(name))
+            fn = E.make_batch(sc)
             per_seed = {}
             for seed in candidates(st):
                 if seed == "initial" and set_name != "nominal" and tuned[name]["best_seed"] != "initial":
                     continue
-                s = setup._replace(gains=make_gains(dtype=dtype, **runs[seed]["gains"]))
-                res, _, _ = mc.run(s, n, st["seed"], ranges, st["chunk"], progress=False, dtype=dtype, chunk_fn=fn)
+                res, _, _ = MC.run(sc, make_gains(dtype=sc.dtype, **runs[seed]["gains"]), n, st["seed"], st["chunk"], progress=False, fn=fn)
                 per_seed[seed] = (row(res), res)
             out[set_name][name] = per_seed
             b = per_seed[tuned[name]["best_seed"]][0]
@@ -477,8 +466,7 @@ def build_summary(study, tuned, results, sizes, timing) -> dict:
     any_cfg = study["configs"][st["controllers"][0]]
     summary = {
         "controllers": controllers,
-        "sets": {k: {kk: v[kk] for kk in ("body_mass", "friction_scale", "sigma", "model_error", "nominal_mass", "control_rate")}
-                 for k, v in sets.items()},
+        "sets": {k: {kk: v["scenario"][kk] for kk in STRESS_KEYS} for k, v in sets.items()},
         "setup": {"study": st, "config": study["path"], "out": study["out"], "tuning_config": study["tuning_path"], "scenario": any_cfg["scenario"], "loss": any_cfg["loss"],
                   "budget": {"steps": any_cfg["train"]["steps"], "rollouts_per_step": any_cfg["train"]["seeds"],
                              "duration_s": any_cfg["scenario"]["duration"]},
@@ -553,9 +541,9 @@ def readme(summary: dict) -> str:
         lines.append(f"| {c['claim']} | {c['source']} | **{c['verdict']}** | {c['evidence']} |")
     reseed = next(x for x in itertools.count(st["seed"] + 1) if x not in st["tuning_seeds"])
     nominal = summary["sets"]["nominal"]
-    flag = {"body_mass": "--body-mass", "friction_scale": "--friction-scale", "sigma": "--sigma", "model_error": "--model-error",
-            "nominal_mass": "--nominal-mass", "control_rate": "--control-rate"}
-    flags = {name: " ".join(f"{flag[k]} {' '.join(f'{x:g}' for x in v) if isinstance(v, list) else f'{v:g}'}"
+    flag = lambda k: "--" + k.replace("_", "-")  # marse-mc's flag of a scenario key
+    level = lambda k, v: [v, v] if k == "disturbance_sigma" and not isinstance(v, list) else v  # (a range flag: two numbers)
+    flags = {name: " ".join(f"{flag(k)} {' '.join(f'{x:g}' for x in level(k, v)) if isinstance(level(k, v), list) else f'{v:g}'}"
                             for k, v in r.items() if v != nominal[k]) for name, r in summary["sets"].items() if name != "nominal"}
     lines += ["", "## Tuning", "", "Mean tuning cost on the validation draws (the tuner's loss: tracking, effort, chattering, workspace; "
               "exact sign); *rejected steps*: steps the tuner refused (a non-finite gradient or a diverged training rollout).", "",
@@ -631,15 +619,13 @@ def plots(out_dir, study, tuned, results, summary):
     fig.savefig(os.path.join(out_dir, "pareto.png"), dpi=90)
     plt.close(fig)
     # each law's worst draw, re-run for its trajectory
-    settings = eval_sets(study)["nominal"]
-    settings = {**settings, "backend": backends.auto(settings["mode"]) if settings["backend"] == "auto" else settings["backend"]}
     fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.0 * len(names)), squeeze=False)
     for i, n in enumerate(names):
         res = nominal[n][best[n]][1]
         score = np.where(res["diverged"].astype(bool), np.inf, res["rmse"].mean(1))
         worst = int(np.argmax(score))
-        setup, ranges, dtype = mc.make_setup(settings, n, tuned[n]["runs"][best[n]]["gains"])
-        d, tr = mc.trajectories(setup, study["study"]["seed"], [worst], ranges, dtype)
+        sc = make_scenario(eval_sets(study)["nominal"], controller=get_controller(n))
+        d, tr = MC.trajectories(sc, make_gains(dtype=sc.dtype, **tuned[n]["runs"][best[n]]["gains"]), study["study"]["seed"], [worst])
         e = np.asarray(tr.e[0])
         j = int(np.argmax(np.sqrt((e ** 2).mean(0))))
         t = np.asarray(tr.t[0])
@@ -725,7 +711,7 @@ def main(argv=None):
     say(f"marse-study: {len(st['controllers'])} controllers x {len(st['tuning_seeds'])} tuning seeds, then {sizes['nominal']} draws of "
         f"the scenario and {st['stress_draws_gpu' if gpu else 'stress_draws']} of each of {len(study['stress'])} stress sets "
         f"({jax.device_count()} x {jax.devices()[0].device_kind})")
-    val_key = jax.random.fold_in(jax.random.PRNGKey(st["seed"]), VALIDATION_FOLD)
+    val_key = streams.key("study validation", st["seed"])
     tuned = {}
     for name in st["controllers"]:
         start_costs = choose_start(study, name, st["validation_draws"], val_key, say)

@@ -39,14 +39,16 @@ import optax
 from jax.sharding import NamedSharding, PartitionSpec
 
 import marse_jax as mj
+from marse_jax import evaluation as E
+from marse_jax import streams
 from marse_jax.config import ConfigError, atomic_write, find_config, gain_file_text, load_gain_file, load_toml, validate_tuning
-from marse_jax.controllers import MU_TUNE_RANGE
-from marse_jax.gradients import Whole
+from marse_jax.controllers import GAIN_SPECS
+from marse_jax.cost import TERMS
 from marse_jax.loop import gradient_windows
 from marse_jax.outputs import OutputError, check_file
-from marse_jax.sharding import batch_mesh, cpu_codegen_flags, use_all_cpu_cores, vmap_sharded
-from tuning import loss as L
-from tuning.objective import HELDOUT_FOLD, as_table, make_objective
+from marse_jax.scenario import make_scenario
+from marse_jax.sharding import batch_mesh, cpu_codegen_flags, use_all_cpu_cores
+from tuning.objective import as_table, check_trainable, make_objective
 
 
 def _parse(argv):
@@ -95,10 +97,13 @@ def load_config(args):
     name, table = load_gain_file(init)
 
 
-    lo, hi = MU_TUNE_RANGE
-    if "mu" in cfg["train"]["tune"] and any(not lo < float(x) < hi for x in np.ravel(table["mu"])):
-        raise ConfigError(f"config key 'train.init': {init} has gains.mu = {table['mu']}, outside ({lo:g}, {hi:g}), the "
-                          f"range the tuner can represent; start from {lo:g} < mu < {hi:g}, or leave mu out of train.tune")
+    check_trainable(cfg)
+    for k in cfg["train"]["tune"]:
+        spec = GAIN_SPECS[k]
+        if not spec.tunable(table[k]):
+            lo, hi = spec.tune_range
+            raise ConfigError(f"config key 'train.init': {init} has gains.{k} = {table[k]}, outside ({lo:g}, {hi:g}), the "
+                              f"range the tuner can represent; start from {lo:g} < {k} < {hi:g}, or leave {k} out of train.tune")
     if name != cfg["scenario"]["controller"]:
         raise ConfigError(f"config key 'train.init': {init} holds gains of {name}, the scenario tunes "
                           f"{cfg['scenario']['controller']}; give a gain file of that controller")
@@ -113,7 +118,6 @@ def load_config(args):
 
 
 MAX_STEPS = 100000  # the steps of a run with a time budget: as many as fit (train.steps is for runs without one)
-VALIDATION_FOLD = 3 * 10**6  # validation draws: fold_in(PRNGKey(train.seed), VALIDATION_FOLD) (training: folds < 10**6; held-out: 10**6)
 
 
 class Tuner:
@@ -144,9 +148,8 @@ class Tuner:
         self.steps = t["steps"] if not self.budget_s else MAX_STEPS  # with a time budget, the budget decides
         self.n_val, self.validate_every = t["validation_draws"], t["validate_every"]
         self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), optax.scale_by_adam(eps=t["adam_eps"]))
-        self.key = jax.random.PRNGKey(t["seed"])
-        self.validation_key = (jax.random.fold_in(jax.random.PRNGKey(t["seed"]), VALIDATION_FOLD)
-                               if validation_key is None else validation_key)
+        self.key = jax.random.PRNGKey(t["seed"])  # training step k: fold_in(this, k) (marse_jax.streams.training_key)
+        self.validation_key = streams.key("validation", t["seed"]) if validation_key is None else validation_key
         value_and_grad = jax.value_and_grad(objective.loss_and_aux, has_aux=True)
         self._vg = jax.jit(value_and_grad)  # the gradient alone (benchmarks time it apart from the step)
 
@@ -333,42 +336,14 @@ def load_checkpoint(path, tuner, fingerprint):
 # ---- evaluation and report ---------------------------------------------------------------------------
 
 
-def make_evaluator(cfg, n_seeds, mode):
-    """A compiled function gains -> held-out metrics (seeds never used in training), exact sign.
-    Built once per mode; every candidate's gains go through the same compiled rollout."""
-
-
-    sc = L.make_scenario(cfg, mode=mode, dtype="float64")  # float64 whatever the training dtype
-    sc = sc._replace(loop=sc.loop._replace(gradient=Whole()))  # forward only: no checkpoints
-
-    key = jax.random.fold_in(jax.random.PRNGKey(cfg["train"]["seed"]), HELDOUT_FOLD)  # the objective's held-out draws
-    plants, keys, _ = L.draw(key, n_seeds, sc)
-
-    plants, keys = jax.device_put((plants, keys))
-
-    def batch(gains):
-        def one(g, p, k):
-            cost, div, tr = L.rollout_cost(g, p, k, sc, exact_sign=True)
-            return cost, div, mj.compute_metrics(tr), tr.diverged_time, tr.diverged_joint, jnp.stack(L.cost_terms(tr, p, sc))
-        return vmap_sharded(one, plants, keys, consts=gains)  # each device its slice of the draws
-
-    run = jax.jit(batch)
+def make_evaluator(objective, n_seeds):
+    """gains -> held-out metrics (:func:`marse_jax.evaluation.summary`) of ``objective``'s held-out
+    draws (never used in training), exact sign, float64: every candidate's gains through the same
+    compiled rollouts (:attr:`tuning.objective.Objective.scores`)."""
 
     def evaluate(gains):
-        costs, div, m, t_div, j_div, terms = run(jax.tree.map(lambda x: jax.numpy.asarray(x, jax.numpy.float64), gains))
-        div = np.asarray(div)
-        ok = ~div
-        res = {"mode": mode, "n": int(n_seeds), "diverged": int(div.sum()), "costs": np.asarray(costs).tolist()}
-        if div.any():
-            first = int(np.argmin(np.asarray(t_div)))
-            res["first_divergence"] = {"time_s": float(np.asarray(t_div)[first]), "joint": int(np.asarray(j_div)[first]) + 1}
-        if ok.any():
-            res["cost_mean"] = float(np.asarray(costs)[ok].mean())
-            res["terms"] = dict(zip(L.TERMS, np.asarray(terms)[ok].mean(axis=0).tolist()))
-            for name in ("rmse", "max_abs_error", "peak_torque", "chattering"):
-                res[name] = np.asarray(m[name])[ok].mean(axis=0).tolist()
-            res["rmse_mean_over_joints"] = float(np.mean(res["rmse"]))
-        return res
+        res = jax.tree.map(np.asarray, objective.scores(gains, objective.heldout_key, n_seeds))
+        return {"mode": objective.scenario.loop.mode, **E.summary(res)}
 
     return evaluate
 
@@ -432,7 +407,7 @@ def window_count(cfg):
     windows are rounded up to whole checkpoint blocks, so a short horizon may have fewer than the
     config implies."""
 
-    sc = L.make_scenario(cfg)
+    sc = make_scenario(cfg)
     return gradient_windows(sc.loop, sc.options, sc.controller, sc.duration)
 
 
@@ -491,12 +466,12 @@ def report_markdown(cfg, hist, evals, timing, args, selection=None):
         if with_terms:
             lines += ["", "The cost's terms, mean over the held-out draws that did not diverge (share of the cost in brackets; "
                       "loss.* weights of the config):", "",
-                      "| gains | " + " | ".join(L.TERMS) + " | cost | mean RMSE over joints [rad] |",
-                      "| --- |" + " --- |" * (len(L.TERMS) + 2)]
+                      "| gains | " + " | ".join(TERMS) + " | cost | mean RMSE over joints [rad] |",
+                      "| --- |" + " --- |" * (len(TERMS) + 2)]
             for name, r in with_terms:
                 total = sum(r["terms"].values())
                 lines.append(f"| {name} | " + " | ".join(f"{r['terms'][k]:.4g} ({100 * r['terms'][k] / total if total else 0:.0f} %)"
-                                                         for k in L.TERMS) + f" | {total:.4g} | {r['rmse_mean_over_joints']:.4g} |")
+                                                         for k in TERMS) + f" | {total:.4g} | {r['rmse_mean_over_joints']:.4g} |")
         if evals.get("paper", {}).get("diverged") == n:
             lines += ["", "The paper's gains (its Table 3) were chosen for the continuous-time loop without saturation; in the "
                       "sampled-data loop with torque limits they drive the torques to their limits within the first samples."]
@@ -644,7 +619,7 @@ def main(argv=None):
         n_eval = cfg["train"]["eval_seeds"]
         initial = tuner.objective.gains(tuner.theta0)
         cands = {"tuned": gains, "initial": initial, "paper": mj.paper_gains()._asdict()}
-        evaluate = make_evaluator(cfg, n_eval, cfg["scenario"]["mode"])
+        evaluate = make_evaluator(tuner.objective, n_eval)
         for name, g in cands.items():
             evals[name] = r = evaluate(mj.make_gains(**{k: np.asarray(v, np.float64) for k, v in g.items()}))
             print(f"held-out {name:8s}: diverged {r['diverged']}/{r['n']}"

@@ -1,0 +1,1 @@
+"""The project's commands (argparse, plots, output folders); the library they run is ``marse_jax`` and ``tuning``."""
