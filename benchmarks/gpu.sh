@@ -31,7 +31,7 @@ t() { local lim=$1; shift; echo "=== $*"; local s=$(date +%s); timeout $lim "$@"
 # lines 0, 1, 2, 50, 99 (each with its time; step 0 holds the compile) and the mean time per later step.
 tune_run() {
   local tag=$1; shift
-  python -m tuning.tune --config configs/gpu.toml --out $OUT/$tag.toml --force --no-report "$@" > $OUT/$tag.log 2>&1
+  python -m marse_jax.cli.tune --config configs/gpu.toml --out $OUT/$tag.toml --force --no-report "$@" > $OUT/$tag.log 2>&1
   local rc=$?; echo "rc=$rc"
   grep -E "step +(0|1|2|50|99)/|wrote|rror" $OUT/$tag.log
   [ -f $OUT/$tag.report.json ] && python -c "import json, sys

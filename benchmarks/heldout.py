@@ -29,7 +29,8 @@ def main(argv=None):
     import marse_jax as mj
     from marse_jax.config import load_gain_file
     from tuning.objective import make_objective
-    from tuning.tune import _parse, load_config, make_evaluator
+    from marse_jax.cli.tune import _parse, load_config
+    from tuning.objective import make_evaluator
 
     ns = _parse(["--config", args.config])  # marse-tune's own defaults for everything else
     cfg, init = load_config(ns)

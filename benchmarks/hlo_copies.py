@@ -45,7 +45,8 @@ def main(argv=None):
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from tuning.tune import Tuner, _parse, load_config
+    from marse_jax.cli.tune import _parse, load_config
+    from tuning.tuner import Tuner
 
     cli = ["--config", a.config, "--out", "/tmp/hlo_copies.toml"]
     cli += ["--seeds", str(a.seeds)] if a.seeds else []

@@ -80,7 +80,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     from marse_jax.config import atomic_write
-    from tuning.tune import _parse, load_config
+    from marse_jax.cli.tune import _parse, load_config
 
     # marse-tune's own argument parsing and overrides, with this script's overrides
     over = {"--seeds": args.seeds, "--duration": args.duration, "--dtype": args.dtype, "--grad-window": args.grad_window}

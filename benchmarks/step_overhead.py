@@ -27,7 +27,8 @@ def main(argv=None):
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from tuning.tune import Tuner, _parse, load_config, save_checkpoint
+    from marse_jax.cli.tune import _parse, load_config
+    from tuning.tuner import Tuner, save_checkpoint
 
     cfg, table = load_config(_parse(["--config", a.config, "--out", "/tmp/step_overhead.toml"]))
 

@@ -10,7 +10,7 @@ one ended (nothing else of this script shares the cores), and gets ``--budget`` 
 the process's start (its imports included): the compile is in the budget, as a user waits for it.
 Per training seed s (``train.seed = s``: other training draws, search seeds and held-out draws):
 
-* ``gradient``: marse-tune's default tuner (``tuning.tune.Tuner.run`` with ``train.time_budget_s``
+* ``gradient``: marse-tune's default tuner (``tuning.tuner.Tuner.run`` with ``train.time_budget_s``
   = the budget): it stops when its next step would pass the budget and returns the best of the start
   and its validated iterates;
 * ``cmaes_d{D}_p{P}[_lr]``: CMA-ES (the ``cmaes`` library) from the initial gains, sigma 0.3 in the
@@ -101,7 +101,7 @@ def run_one(args):
     snaps = []  # (wall, theta) at the fractions of the budget
     marks = [f * args.budget for f in FRACTIONS[:-1]]
     if method == "gradient":
-        from tuning.tune import Tuner
+        from tuning.tuner import Tuner
 
         tuner = Tuner(cfg, obj)
         state = tuner.init_state()

@@ -236,21 +236,27 @@ def load_toml(path: str) -> dict:
 
 def apply_overrides(cfg: dict, settings) -> dict:
     """``cfg`` with ``SECTION.KEY=VALUE`` settings applied (VALUE in TOML syntax: ``0.1``, ``"rk4"``,
-    ``[50.0, 110.0]``, ``true``); a copy, to be validated by :func:`validate_tuning`."""
+    ``[50.0, 110.0]``, ``true``; a deeper path, ``stress.rate_500hz.control_rate=250.0``, sets a key of
+    a nested table); a copy, to be validated by the reader of ``cfg``."""
     out = {sec: dict(v) if isinstance(v, dict) else v for sec, v in cfg.items()}
     for item in settings:
         key, eq, value = item.partition("=")
-        sec, dot, name = key.strip().partition(".")
-        if not (eq and dot and sec and name):
+        path = [p.strip() for p in key.split(".")]
+        if not (eq and len(path) >= 2 and all(path)):
             raise ConfigError(f"setting {item!r}: expected SECTION.KEY=VALUE, for example train.learning_rate=0.1")
         try:
             parsed = tomllib.loads(f"v = {value.strip()}")["v"]
         except tomllib.TOMLDecodeError:
             raise ConfigError(f"setting {item!r}: the value {value.strip()!r} is not a TOML value; "
-                              f'quote strings ({sec}.{name}="...")') from None
-        if not isinstance(out.setdefault(sec, {}), dict):
-            raise ConfigError(f"setting {item!r}: {sec!r} is not a table of the config")
-        out[sec][name.strip()] = parsed
+                              f'quote strings ({key.strip()}="...")') from None
+        node = out
+        for p in path[:-1]:
+            child = node.setdefault(p, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"setting {item!r}: {p!r} is not a table of the config")
+            node[p] = child = dict(child)  # (a copy: the caller's tables stay as they were)
+            node = child
+        node[path[-1]] = parsed
     return out
 
 

@@ -11,7 +11,7 @@ import pytest
 import marse_jax as mj
 from marse_jax import config as C
 from tuning import loss as L
-from tuning import tune as T
+from marse_jax.cli import tune as T
 from tuning.objective import make_objective
 
 SHORT = {"scenario": {"duration": 0.05}, "train": {"seeds": 2}}

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from marse_jax import reproduce
+from marse_jax.cli import reproduce
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, "results", "paper")

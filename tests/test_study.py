@@ -50,7 +50,7 @@ def test_the_study_pipeline_on_a_tiny_setting(tmp_path):
     it), then every check of its outputs."""
     (tmp_path / "study.toml").write_text(QUICK)
     out = tmp_path / "out"
-    p = _cli("tuning.study", "--config", str(tmp_path / "study.toml"), "--out", str(out), "--quiet", "--set", *QUICK_SETTINGS)
+    p = _cli("marse_jax.cli.study", "--config", str(tmp_path / "study.toml"), "--out", str(out), "--quiet", "--set", *QUICK_SETTINGS)
     assert p.returncode == 0, p.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     _check_outputs_and_the_best_validation_seed(out, summary)
@@ -105,7 +105,7 @@ def _check_report_is_regenerated_from_the_summary(out, tmp_path):
     copy = tmp_path / "copy"
     copy.mkdir()
     (copy / "summary.json").write_text((out / "summary.json").read_text())
-    p = _cli("tuning.study", "--report", str(copy))
+    p = _cli("marse_jax.cli.study", "--report", str(copy))
     assert p.returncode == 0, p.stderr[-2000:]
     assert (copy / "README.md").read_text() == (out / "README.md").read_text()
 
@@ -185,14 +185,14 @@ def test_bad_study_settings_are_refused_naming_the_key(tmp_path, setting, key):
 def test_bad_input_exits_before_any_work_and_writes_nothing(tmp_path):
     (tmp_path / "study.toml").write_text(QUICK)
     out = tmp_path / "never"
-    p = _cli("tuning.study", "--config", str(tmp_path / "study.toml"), "--out", str(out), "--set", "study.test_draws=0")
+    p = _cli("marse_jax.cli.study", "--config", str(tmp_path / "study.toml"), "--out", str(out), "--set", "study.test_draws=0")
     assert p.returncode == 2 and "study.test_draws" in p.stderr and "Traceback" not in p.stderr
     assert not out.exists()
 
 
 def _check_an_existing_output_folder_is_not_replaced_without_force(tmp, out):
     before = (out / "summary.json").read_text()
-    p = _cli("tuning.study", "--config", str(tmp / "study.toml"), "--out", str(out))
+    p = _cli("marse_jax.cli.study", "--config", str(tmp / "study.toml"), "--out", str(out))
     assert p.returncode == 2 and "--force" in p.stderr
     assert (out / "summary.json").read_text() == before
 
@@ -232,7 +232,7 @@ def test_an_independent_loop_ranks_the_study_gains_as_the_study_does(tmp_path):
     plant, nominal = D.plants(sc, draws, drawn=False)
     nominal = jax.tree.map(lambda x: x[None], nominal)  # one model for every draw (no model error)
     h, N = 1.0 / settings["control_rate"], int(round(settings["duration"] * settings["control_rate"]))
-    R = jax.vmap(setup.reference)(jnp.arange(N) * h)
+    R = jax.vmap(sc.reference)(jnp.arange(N) * h)
     ref = tuple(np.asarray(x) for x in R)
     take = lambda tree, i: jax.tree.map(lambda x: np.asarray(x[i]), tree)
     meta = {"h": h, "steps": N, "sigma": settings["disturbance_sigma"], "memory_s": settings["memory_s"],

@@ -11,7 +11,7 @@ import pytest
 import marse_jax as mj
 from marse_jax import config as C
 from tuning import loss as L
-from tuning import tune as T
+from marse_jax.cli import tune as T
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -6,7 +6,7 @@ import jax
 import pytest
 
 from marse_jax import config as C
-from tuning import tune
+from marse_jax.cli import tune
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -152,3 +152,15 @@ def make_objective(config, init: dict | None = None, controller: Controller | No
 def as_table(gains: dict) -> dict:
     """A gains dict (of :attr:`Objective.gains`) as plain lists, for a gain file."""
     return {k: np.asarray(v, np.float64).tolist() for k, v in gains.items()}
+
+
+def make_evaluator(objective, n_seeds):
+    """gains -> held-out metrics (:func:`marse_jax.evaluation.summary`) of ``objective``'s held-out
+    draws (never used in training), exact sign, float64: every candidate's gains through the same
+    compiled rollouts (:attr:`tuning.objective.Objective.scores`)."""
+
+    def evaluate(gains):
+        res = jax.tree.map(np.asarray, objective.scores(gains, objective.heldout_key, n_seeds))
+        return {"mode": objective.scenario.loop.mode, **E.summary(res)}
+
+    return evaluate

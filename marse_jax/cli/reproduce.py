@@ -399,7 +399,7 @@ def claims_readme(docs, duration) -> str:
 
 
 def main(argv=None):
-    from .sharding import cpu_codegen_flags
+    from marse_jax.sharding import cpu_codegen_flags
 
     cpu_codegen_flags()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -414,7 +414,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if not (args.duration > 0 and args.duration <= 600):
         ap.error(f"--duration must be in (0, 600] s, got {args.duration}")
-    from .outputs import OutputError, check_folder, staged_folder
+    from marse_jax.outputs import OutputError, check_folder, staged_folder
 
     try:
         check_folder(args.out, "--out", args.force)

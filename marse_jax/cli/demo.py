@@ -15,7 +15,7 @@ import time
 
 
 def main(argv=None):
-    from .sharding import cpu_codegen_flags
+    from marse_jax.sharding import cpu_codegen_flags
 
     cpu_codegen_flags()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
