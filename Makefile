@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: main test test-slow bench paper demo study tune10 vs-baselines
+.PHONY: main test test-slow bench paper demo study tune10 vs-baselines initial-gains
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -50,6 +50,11 @@ vs-baselines: $(VENV)/.installed
 
 # Every controller tuned alike (3 seeds each, the default budget: 60 steps of 8 draws), then evaluated on 1000 draws of the
 # scenario and 500 of each of four stress sets (docs/study.md; ~50 min on 2 cores)
+# The study's initial gain files: each law's best stable point of a small grid, checked against
+# configs/tune_init_*.toml (docs/study.md; ~3 min on 2 cores)
+initial-gains: $(VENV)/.installed
+	$(PY) -m marse_jax.cli.initial_gains
+
 study: $(VENV)/.installed
 	$(VENV)/bin/marse-study --out results/study --force
 

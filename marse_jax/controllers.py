@@ -77,11 +77,14 @@ class GainSpec(NamedTuple):
 
     def check(self, v) -> str | None:
         """None, or what is wrong with the values ``v`` (an array)."""
-        v = jnp.asarray(v)  # (concrete, or a tracer of a concrete value: jvp's)
+        try:  # NumPy: a config check must not start JAX's backend (the commands set its devices first)
+            v, xp = np.asarray(v, np.float64), np
+        except jax.errors.TracerArrayConversionError:  # a tracer of a concrete value (jvp's)
+            v, xp = jnp.asarray(v), jnp
         lo, hi = self.valid
-        if self.transform == "logit" and bool(jnp.any((v <= lo) | (v >= hi))):
+        if self.transform == "logit" and bool(xp.any((v <= lo) | (v >= hi))):
             return f"outside ({lo:g}, {hi:g}): {self.why}"
-        if self.transform == "log" and bool(jnp.any(v < lo)):
+        if self.transform == "log" and bool(xp.any(v < lo)):
             return f"has a negative value: {self.why}"
         return None
 

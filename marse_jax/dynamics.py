@@ -3,8 +3,9 @@
 All functions are pure, ``jit``/``vmap``/``grad``-able, and follow the dtype of ``params``.
 Bias forces use the recursive Newton-Euler algorithm in Craig's modified-DH form (outward velocity
 and acceleration pass, inward force pass); the mass matrix is the same map from unit joint
-accelerations to torques (a composite-rigid-body form in the same frames is there for the Pallas
-kernels); forward dynamics is an unrolled Cholesky solve of the two.
+accelerations to torques, one column per joint, the form the Pallas kernels share (the C++ step,
+csrc/plant_step.cc, uses the composite-rigid-body algorithm); forward dynamics is an unrolled
+Cholesky solve of the two.
 
 Eq (2):  M(q) qdd + C(q, qd) qd + G(q) + F(q, qd) + E(t) = tau.
 """

@@ -1,20 +1,15 @@
 """The project's random streams, named in one place.
 
 Every random number of a run comes from one of these streams of a root seed (``train.seed``,
-``study.seed`` or ``marse-mc --seed``): a stream is ``fold_in(PRNGKey(seed), fold)`` (the tuner's
-training stream folds in the step number instead, below TRAINING_STEPS; the Monte-Carlo stream
-the draw's index). The folds are distinct by construction (:data:`FOLDS`, checked at import), so
-the held-out, validation, selection, recheck and grid draws of one seed never repeat each other
-or a training step's draws.
+``study.seed`` or ``marse-mc --seed``): a stream is ``fold_in(PRNGKey(seed), fold)``, the tuner's
+training stream folds in the step number instead (below TRAINING_STEPS), and the Monte-Carlo stream
+folds the draw's index into its own key. The folds are distinct by construction (:data:`FOLDS`,
+checked at import), so no two streams of any seeds share a key: a Monte-Carlo run or a study's
+evaluation never repeats a tuning run's training, validation or held-out draws, whatever the seeds.
 
     key = streams.key("validation", seed)          # the tuner's validation draws
     key = streams.training_key(seed, step)         # a training step's batch
-
-The Monte-Carlo stream (``marse-mc``, the study's evaluation sets) draws index i from
-``fold_in(PRNGKey(seed), i)``, the same fold numbers the training stream uses: a Monte-Carlo run
-and a tuning run with equal seeds derive their draws from equal keys (split otherwise:
-:mod:`marse_jax.draws`). Seeds of the two must therefore differ where their draws must
-(``marse-study`` refuses a ``study.seed`` among ``study.tuning_seeds``).
+    key = streams.monte_carlo_key(seed)            # draw i: fold_in(key, i)
 """
 from __future__ import annotations
 
@@ -28,7 +23,8 @@ FOLDS = {
     "validation": 3 * 10**6,  # the tuner's validation draws: the start and the validated iterates
     "selection": 3 * 10**6 + 1,  # choosing among tuning methods (benchmarks/tuner_vs_baselines.py)
     "study validation": 4 * 10**6,  # marse-study's choice of each law's gains (of study.seed)
-    "initial-gain grid": 5 * 10**6,  # the draws the initial-gain grids are scored on (tuning/initial_gains.py)
+    "initial-gain grid": 5 * 10**6,  # the draws the initial-gain grids are scored on (marse_jax/cli/initial_gains.py)
+    "monte carlo": 6 * 10**6,  # marse-mc's draws and the study's evaluation sets: draw i is fold_in(this key, i)
 }
 assert len(set(FOLDS.values())) == len(FOLDS) and min(FOLDS.values()) >= TRAINING_STEPS
 
@@ -46,5 +42,5 @@ def training_key(seed: int, step):
 
 
 def monte_carlo_key(seed: int):
-    """The root of the Monte-Carlo stream: draw i is fold_in(this, i) (:func:`marse_jax.draws.sample_indexed`)."""
-    return jax.random.PRNGKey(seed)
+    """The Monte-Carlo stream's key: draw i is fold_in(this, i) (:func:`marse_jax.draws.sample_indexed`)."""
+    return key("monte carlo", seed)

@@ -108,13 +108,16 @@ def test_float32_and_float64_runs_draw_the_same_plants(tmp_path):
 
     got = {}
     for dtype in ("float32", "float64"):
-        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+        env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
         env.pop("JAX_ENABLE_X64", None)
         cmd = [sys.executable, "-m", "marse_jax.cli.mc", "--gains", "configs/tune_init.toml", "--seeds", "4", "--duration", "0.05",
                "--dtype", dtype, "--out", str(tmp_path / dtype), "--no-plots", "--quiet"]
         p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
         assert p.returncode == 0, p.stderr[-3000:]
         got[dtype] = np.load(tmp_path / dtype / "draws.npz")
+        # every host device used: reading the gain file must not start JAX before the devices are set
+        assert json.loads((tmp_path / dtype / "summary.json").read_text())["timing"]["devices"] == 2
     assert got["float32"]["draw_body_mass"].dtype == np.float32
     for k in ("draw_body_mass", "draw_friction_scale", "draw_disturbance_sigma", "draw_model_error"):
         np.testing.assert_allclose(got["float32"][k].astype(np.float64), got["float64"][k], rtol=1e-6, err_msg=k)
@@ -205,3 +208,33 @@ def test_config_errors_name_the_key(tmp_path, capsys):
     # for the final mode (resolved when the scenario is built, after the XLA flags are set)
     cfg, _, _ = mc.settle(mc._parse(["--config", "configs/default.toml", "--mode", "continuous"]))
     assert (cfg["scenario"]["mode"], cfg["scenario"]["integrator"], cfg["scenario"]["backend"]) == ("continuous", "rk4", "auto")
+
+
+def test_drawn_levels_and_model_errors_roll_out_as_their_definition():
+    """marse-mc's default scenario draws the disturbance level and the model's mass error: each draw's
+    scores are the loop's rollout with that level as the loop's sigma and, as the controller's model,
+    the nominal person's arm with masses and inertias times (1 + error) (params functions), with the
+    draw's noise key (1e-9)."""
+    import jax
+    import jax.numpy as jnp
+
+    import marse_jax as mj
+    from marse_jax import config as C
+    from marse_jax import montecarlo as MC
+    from marse_jax.scenario import make_scenario
+
+    jax.config.update("jax_enable_x64", True)
+    cfg = C.validate_tuning({"scenario": {**C.load_toml("configs/montecarlo.toml")["scenario"], "duration": 0.1}})
+    sc = make_scenario(cfg, controller=mj.get_controller("NCFPIDSMC"))
+    g = mj.make_gains(**C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))[1])
+    res, d, _ = MC.run(sc, g, 3, 5, 3, progress=False)
+    assert len(set(np.round(d.disturbance_sigma, 6))) == 3 and np.all(d.model_error != 0)
+    robot, ref = mj.etsmarse_params(), mj.references.hand_to_mouth()
+    for i in range(3):
+        plant = mj.scale_params(mj.add_human_arm(robot, d.body_mass[i]), 1.0, d.friction_scale[i])
+        model = mj.scale_params(mj.add_human_arm(robot, 75.0), 1.0 + d.model_error[i], 1.0)
+        loop = mj.LoopConfig(mode="sampled", h=1e-3, substeps=2, disturbance_sigma=float(d.disturbance_sigma[i]), integrator="rk4")
+        tr = mj.rollout(plant, model, mj.get_controller("NCFPIDSMC"), g, ref, 0.1, jnp.asarray(d.key[i]), cfg=loop,
+                        options=mj.ControlOptions(memory_s=0.25, gl_block=64), q0=ref(jnp.asarray(0.0))[0])
+        np.testing.assert_allclose(res["rmse"][i], mj.compute_metrics(tr)["rmse"], rtol=1e-9)
+        np.testing.assert_allclose(res["peak_torque"][i], mj.compute_metrics(tr)["peak_torque"], rtol=1e-9)

@@ -27,6 +27,19 @@ def test_check_file_refuses_each_bad_path_naming_the_argument(tmp_path):
     assert (tmp_path / "there.toml").read_text() == "mine"
 
 
+def test_an_output_folder_is_proven_writable_and_nothing_is_left(tmp_path):
+    """A permission check passes for root where the file system refuses (/proc): the folder is made
+    and a file written in it before any work, then both removed again."""
+    if os.path.isdir("/proc/self"):
+        for check in (lambda p: O.check_file(p + "/x.toml", "--out", suffix=".toml"), lambda p: O.check_folder(p, "--out")):
+            with pytest.raises(O.OutputError, match="cannot be created|not writable") as exc:
+                check("/proc/marse/deeper")
+            assert str(exc.value).startswith("--out ")
+    O.check_file(str(tmp_path / "new" / "deeper" / "a.toml"), "--out", suffix=".toml")
+    O.check_folder(str(tmp_path / "other" / "out"), "--out")
+    assert os.listdir(tmp_path) == []
+
+
 def test_check_folder(tmp_path):
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "a").write_text("x")

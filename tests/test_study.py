@@ -172,7 +172,6 @@ def test_claims_follow_their_definitions():
     ("stress.model_error.disturbance_sigma=[2.0, 1.0]", "stress.model_error.disturbance_sigma"),
     ("train.steps=-1", "train.steps"),
     ("study.color=1", "study.color"),
-    ("study.seed=1", "study.seed"),  # a tuning seed: the evaluation draws would repeat its training plants
     ("train.seed=5", "train.seed"),  # set per tuning run by study.tuning_seeds
     ("study.chunk=100000000", "study.chunk"),  # more memory than the machine has
 ])

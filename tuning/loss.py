@@ -14,13 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import marse_jax as mj
 from marse_jax import draws as D
 from marse_jax import evaluation as E
 from marse_jax.controllers import FOLLOWERS, GAIN_FIELDS, GAIN_SPECS, Gains
 from marse_jax.cost import DIVERGED_COST, TERMS, aggregate, cost_terms  # noqa: F401  (the loss's names)
 from marse_jax.gradients import Whole
 from marse_jax.scenario import Scenario, make_scenario  # noqa: F401
+from marse_jax.sharding import vmap_sharded  # each device its slice of the batch
 
 
 # ---- parametrisation ------------------------------------------------------------------------------
@@ -90,8 +90,6 @@ def switching_chattering(gains: Gains, plant, key, sc: Scenario):
 def batch_loss(theta, base: Gains, plants, keys, phi, sc: Scenario):
     """(loss, (costs, n_diverged)) over a batch of plant draws and noise keys."""
     gains = from_theta(theta, base)
-    from marse_jax.sharding import vmap_sharded  # each device its slice of the batch
-
     costs, div, _ = vmap_sharded(lambda c, p, k: rollout_cost(c[0], p, k, sc, c[1]), plants, keys, consts=(gains, phi))
     return aggregate(costs, sc.cost.risk_fraction), (costs, jnp.sum(div))
 

@@ -110,18 +110,24 @@ def make_objective(config, init: dict | None = None, controller: Controller | No
     sc64 = make_scenario(cfg, dtype="float64", controller=sc.controller)  # evaluations in float64 whatever the training dtype
     base64 = mj.make_gains(dtype=jnp.float64, **init)
 
-    def score(gains, d):
-        plants, nominal = D.plants(sc64, d)
+    def score(gains, d, plants):
+        nominal = sc64.nominal
         return vmap_sharded(lambda g, dd, p: E.score_draw(sc64, g, dd, p, nominal), d, plants, consts=gains)
 
-    @jax.jit(static_argnums=2)
+    score_operands = jax.jit(score)
+
     def scores(gains, key, n):
-        return score(jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), gains), D.sample(key, n, sc64))
+        # the draws made first and handed over as operands (the validation below makes them inside
+        # its compiled program: the same numbers, compiled apart, so equal to rounding)
+        d = D.sample(key, n, sc64)
+        plants, _ = D.plants(sc64, d)
+        return score_operands(jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), gains), *jax.device_put((d, plants)))
 
     @jax.jit(static_argnums=2)
     def evaluate(theta, key, n):
         gains = L.from_theta(unflatten(jnp.asarray(theta, jnp.float64)), base64)
-        return score(gains, D.sample(key, n, sc64))["cost"]
+        d = D.sample(key, n, sc64)
+        return score(gains, d, D.plants(sc64, d)[0])["cost"]
 
     @jax.jit(static_argnums=2)
     def population(thetas, key, n):

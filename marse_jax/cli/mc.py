@@ -39,8 +39,15 @@ import json
 import os
 import sys
 
-from marse_jax import backends
+import jax  # (no device is touched before main sets the XLA flags)
+import numpy as np
+
+from marse_jax import montecarlo as MC
 from marse_jax.config import ConfigError, find_config, load_gain_file, load_toml, shipped_config, validate_tuning
+from marse_jax.controllers import get_controller, make_gains
+from marse_jax.evaluation import METRICS
+from marse_jax.montecarlo import chunk_memory
+from marse_jax.scenario import make_scenario
 from marse_jax.outputs import OutputError, check_folder, staged_folder, write_file
 from marse_jax.sharding import cpu_codegen_flags, use_all_cpu_cores
 
@@ -118,8 +125,6 @@ def check(args, cfg) -> None:
         bad("seeds", f"{args.seeds}", "give at least 1 draw")
     if args.chunk < 1:
         bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
-    from marse_jax.montecarlo import chunk_memory
-
     need, have = chunk_memory(args.chunk, s["duration"], s["control_rate"], s["memory_s"], s["dtype"])
     if need > 0.5 * have:
         bad("duration", f"{s['duration']:g} s x {args.chunk} draws per chunk needs ~{need / 2**30:.1f} GiB, more than half of "
@@ -131,14 +136,10 @@ def check(args, cfg) -> None:
 
 
 def plot(out_dir, sc, gains, res, d, summary, seed):
-    import jax
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
-    from marse_jax import montecarlo as MC
 
     files = {}
     ok = ~res["diverged"].astype(bool)
@@ -189,6 +190,8 @@ def plot(out_dir, sc, gains, res, d, summary, seed):
 
 def main(argv=None):
     args = _parse(argv)
+    use_all_cpu_cores()  # before anything starts JAX's backend: one host device per core
+    cpu_codegen_flags()
     try:
         cfg, config_controller, path = settle(args)
         check(args, cfg)
@@ -204,19 +207,9 @@ def main(argv=None):
         print(f"marse-mc: {exc}", file=sys.stderr)
         raise SystemExit(2)
 
-    use_all_cpu_cores()
-    cpu_codegen_flags()
-    import jax
-    import numpy as np
-
     s = cfg["scenario"]
     if s["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
-    from marse_jax import montecarlo as MC
-    from marse_jax.controllers import get_controller, make_gains
-    from marse_jax.evaluation import METRICS
-    from marse_jax.scenario import make_scenario
-
     sc = make_scenario(cfg, controller=get_controller(controller))  # "auto" resolved after the XLA flags (it asks JAX for the device)
     gains = make_gains(dtype=sc.dtype, **table)
     backend = sc.backend if sc.backend == "mjx" else sc.backend.name

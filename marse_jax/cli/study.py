@@ -54,7 +54,8 @@ def _parse(argv):
     ap.add_argument("--config", default="configs/study.toml", help="study config (TOML)")
     ap.add_argument("--out", default="results/study", help="output folder")
     ap.add_argument("--force", action="store_true", help="replace --out if it exists and is not empty")
-    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="override a key of the study or its tuning config")
+    ap.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                    help="override a key of the study or its tuning config (repeat it, or give several)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--report", metavar="DIR", help="only rewrite DIR/README.md and the claims of DIR/summary.json from its summary (no run)")
     return ap.parse_args(argv)
@@ -75,6 +76,8 @@ def rewrite_report(folder: str) -> None:
 
 def main(argv=None):
     args = _parse(argv)
+    use_all_cpu_cores()  # before anything starts JAX's backend: one host device per core
+    cpu_codegen_flags()
     try:
         if args.report:
             rewrite_report(args.report)
@@ -86,8 +89,6 @@ def main(argv=None):
         print(f"marse-study: {exc}", file=sys.stderr)
         raise SystemExit(2)
     say = (lambda *a: None) if args.quiet else (lambda m: print(m, flush=True))
-    use_all_cpu_cores()
-    cpu_codegen_flags()
     jax.config.update("jax_enable_x64", True)
     st = study["study"]
     gpu = jax.default_backend() == "gpu"

@@ -14,11 +14,11 @@ train.time_budget_s (--time-budget) the run stops before the step that would pas
 compile included (docs/tuning.md). The final gains are evaluated with the exact sign. A step whose loss or gradient is not finite, or in
 which a training rollout diverged, is rejected (not applied) and the learning rate for later steps
 is halved. Progress is printed every step; the optimiser state is checkpointed to OUT.ckpt.npz (every
-5 s, after the last step, and when the run is interrupted) so that --resume continues to the same result; it is removed after a successful run. Outputs (each
+5 s, when the tuning ends, and when the run is interrupted) so that --resume continues to the same result; it is removed after a successful run. Outputs (each
 written atomically, only at the end, the gain file last): OUT (the gains, schema of
 configs/paper.toml; default results/tuned/<config name>.toml), OUT minus .toml plus .report.md /
 .report.json / .loss.png (loss curve and held-out metrics of the tuned gains against the initial
-and the paper's gains, in both loop modes). Output paths are checked before any work; files that
+and the paper's gains, in the config's loop mode). Output paths are checked before any work; files that
 exist are replaced only with --force.
 """
 from __future__ import annotations
@@ -338,9 +338,10 @@ def main(argv=None):
     saved = {"at": time.perf_counter()}
 
     def save(state):
-        # checkpoint at most every CHECKPOINT_S and after the last step (an interrupt saves the last
-        # finished step below): np.savez and the history's JSON take 2-6 ms, ~1 % of a GPU's step
-        if state["step"] == tuner.steps or time.perf_counter() - saved["at"] >= CHECKPOINT_S:
+        # checkpoint at most every CHECKPOINT_S (an interrupt saves the last finished step below, and
+        # the end of the tuning is saved before the evaluation): np.savez and the history's JSON take
+        # 2-6 ms, ~1 % of a GPU's step
+        if time.perf_counter() - saved["at"] >= CHECKPOINT_S:
             save_checkpoint(ckpt, tuner, state, fingerprint)
             saved["at"] = time.perf_counter()
 
@@ -368,6 +369,8 @@ def main(argv=None):
             print(f"\nmarse-tune: interrupted at step {state['step']} of {tuner.steps}; {saved}", file=sys.stderr)
             raise SystemExit(130) from None
         raise
+    if state["step"] > done_at_start:
+        save_checkpoint(ckpt, tuner, state, fingerprint)  # the tuning is done: an interrupted evaluation resumes after it
     timing["tuning_s"] = state["elapsed_s"]
     best = state["best"]
     if best is not None:

@@ -76,10 +76,6 @@ def load_study(path: str, settings=()) -> dict:
     for k in ("validation_draws", "test_draws", "test_draws_gpu", "stress_draws", "stress_draws_gpu", "chunk"):
         _int(f"study.{k}", st[k], 1)
     _int("study.seed", st["seed"], 0)
-    if st["seed"] in seeds:
-        # marse-mc's draw i is fold_in(PRNGKey(seed), i), as training step i's draws of train.seed = seed
-        _fail("study.seed", f"{st['seed']} is one of study.tuning_seeds: its evaluation draws would repeat that tuning "
-              "run's training plants", "choose a seed that is not a tuning seed")
     for k in ("train.seed", "train.tune", "train.init", "scenario.controller"):
         if any(x.partition("=")[0].strip() == k for x in settings):
             _fail(k, "set per controller by the study", "use study.tuning_seeds, the controllers' gains (Controller.uses), "

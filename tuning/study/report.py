@@ -3,7 +3,6 @@ them (scenario.toml for marse-mc --config, tuning/NAME.toml for marse-tune --con
 """
 from __future__ import annotations
 
-import itertools
 import os
 
 import jax
@@ -75,7 +74,7 @@ def readme(summary: dict) -> str:
         "",
         f"**Tuning, the same for every law.** marse-tune's optimiser on the same loss, {b['steps']} Adam steps x {b['rollouts_per_step']} rollouts "
         f"of the whole motion, every gain the law reads, per joint, from the law's initial gain file (`configs/tune_init_*.toml`: "
-        f"the best stable point of a small grid, `benchmarks/initial_gains.py`); {len(st['tuning_seeds'])} tuning seeds "
+        f"the best stable point of a small grid, `make initial-gains`); {len(st['tuning_seeds'])} tuning seeds "
         f"({', '.join(map(str, st['tuning_seeds']))}). Each law's gains in the tables: of its tuned seeds and its initial gains, those with "
         f"the lowest mean tuning cost on {st['validation_draws']} validation draws, disjoint from the training and test draws "
         "(the initial gains are a candidate so that a law the tuner made worse is compared at its start; marked *initial*).",
@@ -115,7 +114,7 @@ def readme(summary: dict) -> str:
     lines += ["## The paper's claims", "", "| claim | source | verdict | evidence |", "| --- | --- | --- | --- |"]
     for c in summary["claims"]:
         lines.append(f"| {c['claim']} | {c['source']} | **{c['verdict']}** | {c['evidence']} |")
-    reseed = next(x for x in itertools.count(st["seed"] + 1) if x not in st["tuning_seeds"])
+    reseed = st["seed"] + 1
     nominal = summary["sets"]["nominal"]
     flag = lambda k: "--" + k.replace("_", "-")  # marse-mc's flag of a scenario key
     level = lambda k, v: [v, v] if k == "disturbance_sigma" and not isinstance(v, list) else v  # (a range flag: two numbers)
@@ -138,7 +137,7 @@ def readme(summary: dict) -> str:
               f"marse-mc --config {su['out']}/scenario.toml --gains {su['out']}/gains/{list(C)[-1]}.toml --seeds {n} --seed {reseed}",
               "```", "",
               f"The second command evaluates one law's gains on {n} other draws of the nominal set (the study's are marse-mc's seed "
-              f"{st['seed']}; seed {reseed} is neither that nor a tuning seed); its mean RMSE should agree with the row's within about "
+              f"{st['seed']}; every seed's Monte-Carlo draws are apart from every tuning run's: marse_jax/streams.py); its mean RMSE should agree with the row's within about "
               "3 standard errors of the difference (`sem` in summary.json)."
               + (" A stress row: add that set's marse-mc flags (" + "; ".join(f"{k}: `{v}`" for k, v in flags.items()) + ")." if flags else "")]
     return "\n".join(lines) + "\n"

@@ -1,10 +1,10 @@
-"""How the study's initial gain files (configs/tune_init_*.toml) were picked: for every controller,
-a small grid of scalar gains (the same value on every joint), each point scored by the tuning
-objective of configs/default.toml on 16 rollouts of the whole motion drawn from a key that neither
-the tuner, the study's validation draws nor its evaluation use (fold 3*10**6 of PRNGKey(0)), exact
+"""The study's initial gain files (configs/tune_init_*.toml), a step of the pipeline: for every
+controller, a small grid of scalar gains (the same value on every joint), each point scored by the
+tuning objective of configs/default.toml on 16 rollouts of the whole motion from the "initial-gain
+grid" stream of marse_jax.streams (which no tuning run, validation or evaluation draws from), exact
 sign. The start is the point with the lowest mean cost among those that diverged on none of the 16.
 
-    python benchmarks/initial_gains.py [--draws 16] [--controllers PID CTPD ...]
+    python -m marse_jax.cli.initial_gains [--draws 16] [--controllers PID CTPD ...]    (make initial-gains)
 
 Prints every grid point's mean and worst cost and the number diverged, then each controller's pick
 beside the gains of its initial file in configs/ ("matches" or "differs"). A grid does not tune:
@@ -17,23 +17,16 @@ import itertools
 import os
 import sys
 
+import jax  # (no device is touched before main sets the XLA flags)
+import numpy as np
+
+import marse_jax as mj
+from marse_jax import config as C
+from marse_jax import streams
+from marse_jax.cost import DIVERGED_COST
 from marse_jax.sharding import cpu_codegen_flags, use_all_cpu_cores
+from tuning.objective import make_objective
 
-use_all_cpu_cores()
-cpu_codegen_flags()
-
-import jax  # noqa: E402
-
-jax.config.update("jax_enable_x64", True)
-import numpy as np  # noqa: E402
-
-import marse_jax as mj  # noqa: E402
-from marse_jax import config as C  # noqa: E402
-from marse_jax import streams  # noqa: E402
-from tuning.loss import DIVERGED_COST  # noqa: E402
-from tuning.objective import make_objective  # noqa: E402
-
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 MU = [0.5]  # mu < 1 keeps the newest GL weights small at 1 kHz (configs/tune_init.toml)
 GRIDS = {  # units: PID, FPID, NCFPIDSMC kp, ki, kd in N m per rad (s); CTPD kp, kd in 1/s^2, 1/s (acceleration)
     "PID": {"kp": [50, 200, 800], "ki": [2, 20, 200], "kd": [1, 2, 5]},
@@ -47,7 +40,7 @@ GRIDS = {  # units: PID, FPID, NCFPIDSMC kp, ki, kd in N m per rad (s); CTPD kp,
 
 def init_file(name: str) -> str:
     """The study's initial gain file of a controller (configs/study.toml's [init] table)."""
-    return os.path.join(ROOT, "configs", f"tune_init_{name.lower()}.toml")
+    return C.shipped_config(f"tune_init_{name.lower()}.toml") or f"configs/tune_init_{name.lower()}.toml"
 
 
 def main(argv=None):
@@ -55,13 +48,16 @@ def main(argv=None):
     ap.add_argument("--draws", type=int, default=16)
     ap.add_argument("--controllers", nargs="+", default=list(GRIDS), choices=list(GRIDS))
     args = ap.parse_args(argv)
-    _, base = C.load_gain_file(os.path.join(ROOT, "configs", "tune_init.toml"))  # gains a law does not read
+    use_all_cpu_cores()
+    cpu_codegen_flags()
+    jax.config.update("jax_enable_x64", True)
+    _, base = C.load_gain_file(C.shipped_config("tune_init.toml"))  # gains a law does not read
     key = streams.key("initial-gain grid", 0)
     picks = {}
     for name in args.controllers:
         ctrl = mj.get_controller(name)
-        cfg = C.validate_tuning({**C.load_toml(os.path.join(ROOT, "configs", "default.toml")),
-                                 "train": {**C.load_toml(os.path.join(ROOT, "configs", "default.toml"))["train"], "tune": list(ctrl.uses)}})
+        cfg = C.validate_tuning({**C.load_toml(C.shipped_config("default.toml")),
+                                 "train": {**C.load_toml(C.shipped_config("default.toml"))["train"], "tune": list(ctrl.uses)}})
         obj = make_objective(cfg, init=base, controller=ctrl)
         grid = GRIDS[name]
         best = None
@@ -81,7 +77,7 @@ def main(argv=None):
         path = init_file(name)
         have = C.load_gain_file(path)[1] if os.path.exists(path) else None
         same = have is not None and all(np.allclose(have[k], v) for k, v in best[0].items())
-        print(f"{name:9s} pick {best[0]} (mean cost {best[1]:.4g}); {os.path.relpath(path, ROOT)} "
+        print(f"{name:9s} pick {best[0]} (mean cost {best[1]:.4g}); {path} "
               f"{'matches' if same else 'differs' if have else 'is missing'}")
     return 0
 
