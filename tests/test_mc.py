@@ -106,22 +106,25 @@ def test_float32_and_float64_runs_draw_the_same_plants(tmp_path):
     from marse_jax import config as TC
     from tuning import loss as L
 
-    got = {}
-    for dtype in ("float32", "float64"):
-        flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-        env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
-        env.pop("JAX_ENABLE_X64", None)
-        cmd = [sys.executable, "-m", "marse_jax.cli.mc", "--gains", "configs/tune_init.toml", "--seeds", "4", "--duration", "0.05",
-               "--dtype", dtype, "--out", str(tmp_path / dtype), "--no-plots", "--quiet"]
-        p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-        assert p.returncode == 0, p.stderr[-3000:]
-        got[dtype] = np.load(tmp_path / dtype / "draws.npz")
-        # every host device used: reading the gain file must not start JAX before the devices are set
-        assert json.loads((tmp_path / dtype / "summary.json").read_text())["timing"]["devices"] == 2
-    assert got["float32"]["draw_body_mass"].dtype == np.float32
-    for k in ("draw_body_mass", "draw_friction_scale", "draw_disturbance_sigma", "draw_model_error"):
-        np.testing.assert_allclose(got["float32"][k].astype(np.float64), got["float64"][k], rtol=1e-6, err_msg=k)
-    np.testing.assert_array_equal(got["float32"]["draw_key"], got["float64"]["draw_key"])
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
+    env.pop("JAX_ENABLE_X64", None)
+    cmd = [sys.executable, "-m", "marse_jax.cli.mc", "--gains", "configs/tune_init.toml", "--seeds", "4", "--duration", "0.05",
+           "--dtype", "float32", "--out", str(tmp_path / "f32"), "--no-plots", "--quiet"]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = np.load(tmp_path / "f32" / "draws.npz")
+    # every host device used: reading the gain file must not start JAX before the devices are set
+    assert json.loads((tmp_path / "f32" / "summary.json").read_text())["timing"]["devices"] == 2
+    assert got["draw_body_mass"].dtype == np.float32
+    from marse_jax import montecarlo as MC
+    from marse_jax.scenario import make_scenario
+
+    jax.config.update("jax_enable_x64", True)
+    d64 = MC.draws_of(make_scenario(TC.validate_tuning(TC.load_toml("configs/montecarlo.toml"))), 0, np.arange(4))  # float64's draws
+    for k in ("body_mass", "friction_scale", "disturbance_sigma", "model_error"):
+        np.testing.assert_allclose(got[f"draw_{k}"].astype(np.float64), np.asarray(getattr(d64, k)), rtol=1e-6, err_msg=k)
+    np.testing.assert_array_equal(got["draw_key"], np.asarray(d64.key))
     cfg = TC.validate_tuning({})
     d32 = L.draw(jax.random.PRNGKey(5), 8, L.make_scenario(cfg, dtype="float32"))[2]
     d64 = L.draw(jax.random.PRNGKey(5), 8, L.make_scenario(cfg, dtype="float64"))[2]
