@@ -40,13 +40,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import fractional as fr
-from .params import N_JOINTS
+from .params import ETSMARSE_JOINTS
 
 # ---- gains and options ---------------------------------------------------------------------------
 
 
 class Gains(NamedTuple):
-    """Controller gains; each a scalar or a (7,) array. Controllers read the fields they use."""
+    """Controller gains; each an (n,) array, one value per joint. Controllers read the fields they use."""
 
     kp: jax.Array  # proportional K_p (eq 23)
     ki: jax.Array  # integral K_i (eq 23)
@@ -127,9 +127,9 @@ def paper_gains(dtype=jnp.float64) -> Gains:
     return make_gains(dtype, **v)
 
 
-def make_gains(dtype=jnp.float64, **values) -> Gains:
-    """Gains from keyword values (scalars or 7-vectors); a gain left out takes its GainSpec default
-    (``mu_s`` follows ``mu``)."""
+def make_gains(dtype=jnp.float64, n_joints: int = ETSMARSE_JOINTS, **values) -> Gains:
+    """Gains of an ``n_joints``-joint arm (default the ETS-MARSE's 7) from keyword values (scalars or
+    n-vectors); a gain left out takes its GainSpec default (``mu_s`` follows ``mu``)."""
     unknown = sorted(set(values) - set(GAIN_FIELDS))
     if unknown:
         raise ValueError(f"make_gains: unknown gain(s) {unknown}; the gains are {list(GAIN_FIELDS)}")
@@ -142,9 +142,10 @@ def make_gains(dtype=jnp.float64, **values) -> Gains:
     out = {}
     for k in GAIN_FIELDS:
         a = jnp.asarray(values[k], dtype)
-        if a.shape not in ((), (N_JOINTS,)):
-            raise ValueError(f"gain {k!r} has shape {a.shape}; give a scalar or {N_JOINTS} values")
-        out[k] = jnp.broadcast_to(a, (N_JOINTS,))
+        if a.shape not in ((), (n_joints,)):
+            raise ValueError(f"gain {k!r} has shape {a.shape}; give a scalar or {n_joints} values (one per joint "
+                             f"of the {n_joints}-joint arm)")
+        out[k] = jnp.broadcast_to(a, (n_joints,))
     return Gains(**out)
 
 
@@ -204,13 +205,13 @@ def switch(s, options: ControlOptions):
 class LawContext(NamedTuple):
     """Inputs of a law at the instant it is evaluated."""
 
-    r: jax.Array  # (7,) theta_d
-    rd: jax.Array  # (7,) d theta_d / dt
-    rdd: jax.Array  # (7,) d^2 theta_d / dt^2
-    e: jax.Array  # (7,) the error used for nonlinear terms (current sample)
-    ed: jax.Array  # (7,) its derivative
-    F: jax.Array  # (7,) nominal friction F(theta_dot) of the controller's model
-    s: jax.Array | None = None  # (7,) the sliding variable at the instant of e, ed when the caller has it
+    r: jax.Array  # (n,) theta_d
+    rd: jax.Array  # (n,) d theta_d / dt
+    rdd: jax.Array  # (n,) d^2 theta_d / dt^2
+    e: jax.Array  # (n,) the error used for nonlinear terms (current sample)
+    ed: jax.Array  # (n,) its derivative
+    F: jax.Array  # (n,) nominal friction F(theta_dot) of the controller's model
+    s: jax.Array | None = None  # (n,) the sliding variable at the instant of e, ed when the caller has it
     # (the continuous loop: computed when e was solved for); None: the surface at (e, ed) from the history
 
 
@@ -219,9 +220,9 @@ class Surface(NamedTuple):
     read: s = s_bar + S_e e + S_ed de/dt (eq 6: s_bar = alpha (GL sum of the earlier samples) +
     lambda int e^2 sign(e), S_e = alpha h^-mu w_0, S_ed = 1). All zeros for laws without a surface."""
 
-    s_bar: jax.Array  # (7,)
-    S_e: jax.Array  # (7,)
-    S_ed: jax.Array  # (7,)
+    s_bar: jax.Array  # (n,)
+    S_e: jax.Array  # (n,)
+    S_ed: jax.Array  # (n,)
 
     def at(self, e, ed):
         return self.s_bar + self.S_e * e + self.S_ed * ed
@@ -326,12 +327,12 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
     L = memory_samples(h, options)
     mu = gains.mu
     mus = _surface_mu(gains, options)
-    orders = jnp.stack([mu, -mu, mus + 1.0, mus], axis=-1)  # (7, 4)
+    orders = jnp.stack([mu, -mu, mus + 1.0, mus], axis=-1)  # (n, 4)
     if options.gl_block:
-        gl = fr.gl_block_init((N_JOINTS,), orders, h, L, options.gl_block, dt, packed=options.gl_flush == "pallas")
+        gl = fr.gl_block_init(e0.shape, orders, h, L, options.gl_block, dt, packed=options.gl_flush == "pallas")
         tables = dtables = None
     else:
-        gl = fr.gl_stream_init((N_JOINTS,), L, dt)
+        gl = fr.gl_stream_init(e0.shape, L, dt)
         tables, dtables = fr.gl_past_tables(orders, h, L, dtype=dt)  # (7, 4, 2L) each
     heads = jnp.asarray(h, dt) ** (-orders)
     w = jax.vmap(lambda o: fr.gl_weights(o, L, dtype=dt))(orders) * heads[..., None]  # (7, 4, L)
@@ -343,7 +344,7 @@ def fractional_init(gains: Gains, h, options: ControlOptions, e0, ed0) -> Fracti
         table=tables,
         dtable=dtables,
         head=heads,
-        integral=jnp.zeros(N_JOINTS, dt),
+        integral=jnp.zeros_like(e0),
         taylor=jnp.stack([e0, ed0], -1),
         cum=cum,
     )
@@ -419,8 +420,8 @@ def _fractional_controller(name, use_fpid, use_nfsmc):
     def law(st, gains, ctx, options, h):
         hist, hist_surf = _history_parts(st, h, options)
         dt = ctx.e.dtype
-        u_bar = jnp.zeros(N_JOINTS, dt)
-        K_e = jnp.zeros(N_JOINTS, dt)  # diagonal
+        u_bar = jnp.zeros_like(ctx.e)
+        K_e = jnp.zeros_like(ctx.e)  # diagonal
         if use_fpid:
             ub, ke = _fpid_affine(st, gains, hist)
             u_bar, K_e = u_bar + ub, K_e + ke
@@ -455,14 +456,14 @@ NCFPIDSMC = _fractional_controller("NCFPIDSMC", True, True)
 
 
 class IntegralState(NamedTuple):
-    integral: jax.Array  # (7,) int e dt
+    integral: jax.Array  # (n,) int e dt
 
 
 def _pid():
     """Integer-order PID: K_p e + K_i int e dt + K_d de/dt (the FPID of eq 23 at mu = 1)."""
 
     def init(nominal, gains, h, options, e0, ed0):
-        return IntegralState(jnp.zeros(N_JOINTS, e0.dtype))
+        return IntegralState(jnp.zeros_like(e0))
 
     def law(st, gains, ctx, options, h):
         u_bar = gains.ki * st.integral
@@ -479,11 +480,11 @@ def _computed_torque():
     """Computed-torque PD: M (r_dd + K_d de/dt + K_p e) + C theta_d + G (+ F)."""
 
     def init(nominal, gains, h, options, e0, ed0):
-        return IntegralState(jnp.zeros(N_JOINTS, e0.dtype))
+        return IntegralState(jnp.zeros_like(e0))
 
     def law(st, gains, ctx, options, h):
         u_bar = ctx.F if options.model_friction else jnp.zeros_like(ctx.F)
-        Z = jnp.zeros(N_JOINTS, ctx.e.dtype)
+        Z = jnp.zeros_like(ctx.e)
         return AffineLaw(u_bar, Z, Z, ctx.rdd, gains.kp, gains.kd), _no_surface(ctx.e)
 
     def update(st, gains, e, h, options):
@@ -496,10 +497,10 @@ def _classical_smc():
     """Classical SMC: s = de/dt + lambda e, u = M (r_dd + lambda de/dt) + C theta_d + G (+ F) + K_s sign(s)."""
 
     def init(nominal, gains, h, options, e0, ed0):
-        return IntegralState(jnp.zeros(N_JOINTS, e0.dtype))
+        return IntegralState(jnp.zeros_like(e0))
 
     def law(st, gains, ctx, options, h):
-        Z = jnp.zeros(N_JOINTS, ctx.e.dtype)
+        Z = jnp.zeros_like(ctx.e)
         surface = Surface(Z, gains.lam + Z, jnp.ones_like(Z))  # s = de/dt + lambda e
         u_bar = (ctx.F if options.model_friction else jnp.zeros_like(ctx.F)) + gains.ks * switch(_switched(surface, ctx), options)
         return AffineLaw(u_bar, Z, Z, ctx.rdd, jnp.zeros_like(ctx.e), gains.lam), surface
@@ -526,12 +527,14 @@ def get_controller(name: str) -> Controller:
         raise ValueError(f"unknown controller {name!r}; choose one of {list(CONTROLLERS)}") from None
 
 
-def validate_gains(gains: Gains, controller: Controller | None = None) -> Gains:
-    """Concrete checks: finite, non-negative gains; fractional orders inside their valid range."""
+def validate_gains(gains: Gains, controller: Controller | None = None, n_joints: int | None = None) -> Gains:
+    """Concrete checks: one value per joint (the same n for every gain; ``n_joints``: that n),
+    finite, non-negative gains; fractional orders inside their valid range."""
+    n = jnp.shape(gains.kp)[0] if n_joints is None and jnp.ndim(gains.kp) == 1 else n_joints
     for k in GAIN_FIELDS:
         v = jnp.asarray(getattr(gains, k))
-        if v.shape != (N_JOINTS,):
-            raise ValueError(f"gain {k!r} has shape {v.shape}; expected ({N_JOINTS},)")
+        if v.shape != (n,):
+            raise ValueError(f"gain {k!r} has shape {v.shape}; expected ({n},), one value per joint of the {n}-joint arm")
         if not bool(jnp.all(jnp.isfinite(v))):
             raise ValueError(f"gain {k!r} = {v} contains NaN or inf; give finite values")
         wrong = GAIN_SPECS[k].check(v)

@@ -1,4 +1,4 @@
-"""Rigid-body kinematics and dynamics of the ETS-MARSE arm (eqs 1-3), modified DH.
+"""Rigid-body kinematics and dynamics of an n-joint serial arm (eqs 1-3), modified DH.
 
 All functions are pure, ``jit``/``vmap``/``grad``-able, and follow the dtype of ``params``.
 Bias forces use the recursive Newton-Euler algorithm in Craig's modified-DH form (outward velocity
@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import N_JOINTS, ArmParams
+from .params import ArmParams, n_joints
 
 
 def twist(alpha):
@@ -35,7 +35,7 @@ def twist(alpha):
 
 
 def link_transforms(params: ArmParams, q):
-    """Per-joint rotation R_{i-1,i} (7, 3, 3) and origin p_{i-1,i} (7, 3) of frame i in frame i-1.
+    """Per-joint rotation R_{i-1,i} (n, 3, 3) and origin p_{i-1,i} (n, 3) of frame i in frame i-1.
 
     Table 2: frame i = frame i-1 . RotX(alpha_{i-1}) . TransX(a_{i-1}) . RotZ(theta_i) . TransZ(d_i).
     """
@@ -58,11 +58,11 @@ def link_transforms(params: ArmParams, q):
 
 
 def forward_kinematics(params: ArmParams, q):
-    """World (base-frame) 4x4 poses of link frames 1..7, shape (7, 4, 4)."""
+    """World (base-frame) 4x4 poses of link frames 1..n, shape (n, 4, 4)."""
     R, p = link_transforms(params, q)
     Rw, pw = jnp.eye(3, dtype=R.dtype), jnp.zeros(3, dtype=R.dtype)
     poses = []
-    for i in range(N_JOINTS):
+    for i in range(n_joints(params)):
         pw = pw + Rw @ p[i]
         Rw = Rw @ R[i]
         top = jnp.concatenate([Rw, pw[:, None]], axis=1)
@@ -72,7 +72,7 @@ def forward_kinematics(params: ArmParams, q):
 
 
 def jacobian(params: ArmParams, q):
-    """Geometric Jacobian (6, 7) of frame 7's origin in the base frame: rows [linear; angular]."""
+    """Geometric Jacobian (6, n) of frame n's origin in the base frame: rows [linear; angular]."""
     T = forward_kinematics(params, q)
     z = T[:, :3, 2]  # joint axes in the base frame
     o = T[:, :3, 3]  # joint origins (the joint rotates frame i about its own z at its origin)
@@ -156,18 +156,21 @@ def _scal(s, v):
 
 
 def check_arm(params: ArmParams, **vectors) -> None:
-    """At trace time (free under jit): ``params`` is a 7-joint arm and every named vector has shape
-    (7,); else ``ValueError`` naming the argument. Indexing a short vector would not fail (JAX clamps
-    indices): a 6-vector would silently give a 7-joint answer."""
-    for field, want in (("mass", (N_JOINTS,)), ("com", (N_JOINTS, 3)), ("inertia", (N_JOINTS, 3, 3)), ("alpha", (N_JOINTS,)),
-                        ("a", (N_JOINTS,)), ("d", (N_JOINTS,)), ("theta_offset", (N_JOINTS,))):
+    """At trace time (free under jit): ``params`` is an n-joint arm (n = len(params.mass)) and every
+    named vector has shape (n,); else ``ValueError`` naming the argument. Indexing a short vector
+    would not fail (JAX clamps indices): a 6-vector would silently give a 7-joint answer."""
+    n = jnp.shape(params.mass)[0] if jnp.ndim(params.mass) == 1 else 0
+    if n < 1:
+        raise ValueError(f"params.mass has shape {jnp.shape(params.mass)}; give one mass per joint, shape (n,) "
+                         "(for many arms, jax.vmap the function)")
+    for field, want in (("com", (n, 3)), ("inertia", (n, 3, 3)), ("alpha", (n,)), ("a", (n,)), ("d", (n,)), ("theta_offset", (n,))):
         got = jnp.shape(getattr(params, field))
         if got != want:
-            raise ValueError(f"params.{field} has shape {got}; this model is of a {N_JOINTS}-joint arm ({want}); "
-                             "build the parameters with etsmarse_params() or give every field for 7 joints")
+            raise ValueError(f"params.{field} has shape {got}; params.mass makes this a {n}-joint arm ({want}); "
+                             f"give every per-joint field {n} entries (marse_jax.robots.load builds them from a robot file)")
     for name, v in vectors.items():
-        if jnp.shape(v) != (N_JOINTS,):
-            raise ValueError(f"{name} has shape {jnp.shape(v)}; give one value per joint, shape ({N_JOINTS},) "
+        if jnp.shape(v) != (n,):
+            raise ValueError(f"{name} has shape {jnp.shape(v)}; give one value per joint of the {n}-joint arm, shape ({n},) "
                              "(for many states, jax.vmap the function)")
 
 
@@ -178,7 +181,7 @@ def _links(params: ArmParams, q):
     ct, st = jnp.cos(th), jnp.sin(th)
     ca, sa = twist(params.alpha)
     out = []
-    for i in range(N_JOINTS):
+    for i in range(n_joints(params)):
         R = (ct[i], -st[i], 0.0, ca[i] * st[i], ca[i] * ct[i], -sa[i], sa[i] * st[i], sa[i] * ct[i], ca[i])
         p = (params.a[i], -sa[i] * params.d[i], ca[i] * params.d[i])
         c = tuple(params.com[i, k] for k in range(3))
@@ -199,8 +202,9 @@ def _newton_euler(links, qd, qdd, g, first=0):
     zero = 0.0
     w = wd = (zero, zero, zero)
     vd = tuple(x if _is0(x) else -x for x in g)
-    FN = [None] * N_JOINTS
-    for i in range(first, N_JOINTS):
+    n_links = len(links)
+    FN = [None] * n_links
+    for i in range(first, n_links):
         R, p, c, I, m = links[i]
         vd = _mtv(R, _add(_cross(wd, p), _cross(w, _cross(w, p)), vd))
         w_in = _mtv(R, w)
@@ -211,9 +215,9 @@ def _newton_euler(links, qd, qdd, g, first=0):
         F = _scal(m, vdc)
         N = _add(_mv(I, wd), _cross(w, _mv(I, w)))
         FN[i] = (F, N)
-    tau = [None] * N_JOINTS
+    tau = [None] * n_links
     f = n = None
-    for i in reversed(range(N_JOINTS)):
+    for i in reversed(range(n_links)):
         R, p, c, I, m = links[i]
         F, N = FN[i] if i >= first else ((zero,) * 3, (zero,) * 3)
         n_i = _add(N, _cross(c, F))
@@ -229,17 +233,18 @@ def _newton_euler(links, qd, qdd, g, first=0):
 
 
 def _mass_matrix_entries(links):
-    """M as a 7x7 nested list of scalars: column j is the Newton-Euler torque of qdd = e_j with
+    """M as an n x n nested list of scalars: column j is the Newton-Euler torque of qdd = e_j with
     zero velocity and gravity (links before j stay at rest, so their outward pass is skipped).
 
     The mass matrix of the XLA form (mass_matrix, dynamics_terms, forward_dynamics) and of the
     Pallas kernels. (The C++ step, csrc/plant_step.cc, uses the composite-rigid-body algorithm.)"""
+    n = len(links)
     cols = []
-    for j in range(N_JOINTS):
-        e = [0.0] * N_JOINTS
+    for j in range(n):
+        e = [0.0] * n
         e[j] = 1.0
         cols.append(_newton_euler(links, None, e, (0.0, 0.0, 0.0), first=j))
-    return [[cols[min(i, j)][max(i, j)] for j in range(N_JOINTS)] for i in range(N_JOINTS)]
+    return [[cols[min(i, j)][max(i, j)] for j in range(n)] for i in range(n)]
 
 
 def _cholesky_solve(M, b):
@@ -277,10 +282,10 @@ def _stack_matrix(rows):
     return jnp.stack(jnp.broadcast_arrays(*flat)).reshape(len(rows), len(rows[0]), *jnp.shape(flat[0]))
 
 
-def _split(v, name="qd"):
-    if jnp.shape(v) != (N_JOINTS,):
-        raise ValueError(f"{name} has shape {jnp.shape(v)}; give one value per joint, shape ({N_JOINTS},)")
-    return [v[i] for i in range(N_JOINTS)]
+def _split(v, n, name="qd"):
+    if jnp.shape(v) != (n,):
+        raise ValueError(f"{name} has shape {jnp.shape(v)}; give one value per joint of the {n}-joint arm, shape ({n},)")
+    return [v[i] for i in range(n)]
 
 
 def _g(params):
@@ -288,7 +293,8 @@ def _g(params):
 
 
 def _inverse_dynamics(params: ArmParams, q, qd, qdd):
-    return jnp.stack(_newton_euler(_links(params, q), _split(qd), _split(qdd, "qdd"), _g(params)))
+    n = n_joints(params)
+    return jnp.stack(_newton_euler(_links(params, q), _split(qd, n), _split(qdd, n, "qdd"), _g(params)))
 
 
 @jax.custom_vjp
@@ -336,7 +342,7 @@ inverse_dynamics = jax.jit(inverse_dynamics)
 
 def bias_forces(params: ArmParams, q, qd):
     """C(q, qd) qd + G(q) (eq 2, no friction)."""
-    return jnp.stack(_newton_euler(_links(params, q), _split(qd), None, _g(params)))
+    return jnp.stack(_newton_euler(_links(params, q), _split(qd, n_joints(params)), None, _g(params)))
 
 
 def gravity_torques(params: ArmParams, q):
@@ -345,7 +351,7 @@ def gravity_torques(params: ArmParams, q):
 
 
 def mass_matrix(params: ArmParams, q):
-    """Joint-space inertia M(q) (7, 7) of eq (2), symmetric positive definite."""
+    """Joint-space inertia M(q) (n, n) of eq (2), symmetric positive definite."""
     return _stack_matrix(_mass_matrix_entries(_links(params, q)))
 
 
@@ -354,15 +360,16 @@ def dynamics_terms(params: ArmParams, q, qd):
     """(M(q), C(q, qd) qd + G(q)) in one pass over the links."""
     links = _links(params, q)
     M = _mass_matrix_entries(links)
-    b = _newton_euler(links, _split(qd), None, _g(params))
+    b = _newton_euler(links, _split(qd, len(links)), None, _g(params))
     return _stack_matrix(M), jnp.stack(b)
 
 
 def _forward_dynamics(params: ArmParams, q, qd, tau):
     links = _links(params, q)
-    b = _newton_euler(links, _split(qd), None, _g(params))
-    _split(tau, "tau")
-    rhs = [tau[i] - b[i] for i in range(N_JOINTS)]
+    n = len(links)
+    b = _newton_euler(links, _split(qd, n), None, _g(params))
+    _split(tau, n, "tau")
+    rhs = [tau[i] - b[i] for i in range(n)]
     M = _mass_matrix_entries(links)
     return jnp.stack(_cholesky_solve(M, rhs)), M
 
@@ -387,7 +394,7 @@ def _fd_fwd(params, q, qd, tau):
 
 def _fd_bwd(res, g):
     params, q, qd, qdd, M = res
-    lam = jnp.stack(_cholesky_solve(M, [g[i] for i in range(N_JOINTS)]))
+    lam = jnp.stack(_cholesky_solve(M, [g[i] for i in range(len(M))]))
     _, vjp = jax.vjp(lambda p_, q_, v_: _inverse_dynamics(p_, q_, v_, qdd), params, q, qd)
     p_bar, q_bar, qd_bar = vjp(-lam)
     return p_bar, q_bar, qd_bar, lam

@@ -25,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import itertools
 import os
 import platform
 import shutil
@@ -38,15 +39,23 @@ import numpy as np
 from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero, custom_vjp_primal_tree_values
 
 from . import plant
-from .params import N_JOINTS, ArmParams
+from .params import ArmParams, n_joints
 
 SOURCE = Path(__file__).with_name("csrc") / "plant_step.cc"
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
-N_PACKED = N_JOINTS * 19 + 3  # kParams of plant_step.cc
-_TARGETS = {jnp.dtype(jnp.float64): "marse_plant_step_f64", jnp.dtype(jnp.float32): "marse_plant_step_f32"}
-_VJP_TARGETS = {jnp.dtype(jnp.float64): "marse_plant_step_vjp_f64", jnp.dtype(jnp.float32): "marse_plant_step_vjp_f32"}
-_ID_TARGETS = {jnp.dtype(jnp.float64): "marse_id_f64", jnp.dtype(jnp.float32): "marse_id_f32"}
-_ID_VJP_TARGETS = {jnp.dtype(jnp.float64): "marse_id_vjp_f64", jnp.dtype(jnp.float32): "marse_id_vjp_f32"}
+DTYPES = (jnp.dtype(jnp.float64), jnp.dtype(jnp.float32))
+# The library's handlers: (symbol in plant_step.cc, target name without the dtype and joint count)
+_HANDLERS = {"step": "MarsePlantStep", "step_vjp": "MarsePlantStepVjp", "id": "MarseId", "id_vjp": "MarseIdVjp"}
+
+
+def n_packed(n: int) -> int:
+    """kParams of plant_step.cc compiled for n joints."""
+    return n * 19 + 3
+
+
+def _target(kind: str, dtype, n: int) -> str:
+    """The FFI target of a handler for ``dtype`` in the library compiled for ``n`` joints."""
+    return f"marse_{kind}_{'f64' if jnp.dtype(dtype) == jnp.float64 else 'f32'}_n{n}"
 
 
 def _cpu_id() -> str:
@@ -59,8 +68,9 @@ def _cpu_id() -> str:
     return platform.processor() or platform.machine()
 
 
-def library_path() -> Path:
-    """Build (once; cached on disk) and return the shared library of ``csrc/plant_step.cc``."""
+def library_path(n: int = 7) -> Path:
+    """Build (once; cached on disk) and return the shared library of ``csrc/plant_step.cc``
+    compiled for ``n`` joints (``-DMARSE_N=n``)."""
     cxx = os.environ.get("CXX", "g++")
     exe = shutil.which(cxx)
     if exe is None:
@@ -70,7 +80,8 @@ def library_path() -> Path:
 
     include = jax.ffi.include_dir()
     version = subprocess.run([exe, "--version"], capture_output=True, text=True).stdout.splitlines()[:1]
-    key = hashlib.sha256("\0".join([SOURCE.read_text(), *FLAGS, *version, jaxlib.__version__, _cpu_id()]).encode()).hexdigest()[:16]
+    flags = (*FLAGS, f"-DMARSE_N={int(n)}")
+    key = hashlib.sha256("\0".join([SOURCE.read_text(), *flags, *version, jaxlib.__version__, _cpu_id()]).encode()).hexdigest()[:16]
     cache = Path(os.environ.get("MARSE_JAX_CACHE", Path.home() / ".cache" / "marse_jax"))
     out = cache / f"plant_step-{key}.so"
     if out.exists():
@@ -86,7 +97,7 @@ def library_path() -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
     os.close(fd)
     try:
-        r = subprocess.run([exe, *FLAGS, "-I", include, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+        r = subprocess.run([exe, *flags, "-I", include, str(SOURCE), "-o", tmp], capture_output=True, text=True)
         if r.returncode != 0:
             raise RuntimeError(f"backend='ffi': building {SOURCE.name} failed ({exe}):\n{r.stderr[-2000:]}")
         os.replace(tmp, out)  # atomic: a concurrent build of the same key writes the same file
@@ -97,55 +108,55 @@ def library_path() -> Path:
 
 
 @functools.lru_cache(maxsize=None)
-def _register() -> None:
-    lib = ctypes.cdll.LoadLibrary(str(library_path()))
-    f64, f32 = jnp.dtype(jnp.float64), jnp.dtype(jnp.float32)
-    for sym, name in (("MarsePlantStepF64", _TARGETS[f64]), ("MarsePlantStepF32", _TARGETS[f32]),
-                      ("MarsePlantStepVjpF64", _VJP_TARGETS[f64]), ("MarsePlantStepVjpF32", _VJP_TARGETS[f32]),
-                      ("MarseIdF64", _ID_TARGETS[f64]), ("MarseIdF32", _ID_TARGETS[f32]),
-                      ("MarseIdVjpF64", _ID_VJP_TARGETS[f64]), ("MarseIdVjpF32", _ID_VJP_TARGETS[f32])):
-        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
+def _register(n: int = 7) -> None:
+    lib = ctypes.cdll.LoadLibrary(str(library_path(n)))
+    for (kind, sym), dt in itertools.product(_HANDLERS.items(), DTYPES):
+        name = _target(kind, dt, n)
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, sym + ("F64" if dt == jnp.float64 else "F32"))), platform="cpu")
         # Each arm is independent: under a sharded batch XLA may split the call along the batch
         # dimensions (without this it all-gathers the batch and runs all of it on every device).
         jax.ffi.register_ffi_target_as_batch_partitionable(name)
 
 
-def available() -> tuple[bool, str]:
-    """(True, "") when :func:`step` can run here, else (False, why)."""
+def available(n: int = 7) -> tuple[bool, str]:
+    """(True, "") when :func:`step` can run here for an ``n``-joint arm, else (False, why)."""
     if jax.default_backend() != "cpu":
         return False, f"backend='ffi' has a CPU kernel only, and JAX's default device is {jax.default_backend()}"
     try:
-        _register()
+        _register(int(n))
     except (RuntimeError, OSError) as e:
         return False, str(e)
     return True, ""
 
 
 def pack_params(params: ArmParams, dtype=None):
-    """One arm's parameter vector of plant_step.cc, shape (136,): per link alpha, a, d,
+    """One arm's parameter vector of plant_step.cc, shape (19 n + 3,): per link alpha, a, d,
     theta_offset, mass, com[3], inertia[9] (row-major), friction_viscous, friction_coulomb;
     then gravity[3]."""
     dtype = dtype or params.mass.dtype
-    col = lambda x: jnp.asarray(x, dtype).reshape(N_JOINTS, -1)
+    n = n_joints(params)
+    col = lambda x: jnp.asarray(x, dtype).reshape(n, -1)
     links = jnp.concatenate([col(params.alpha), col(params.a), col(params.d), col(params.theta_offset), col(params.mass),
                              col(params.com), col(params.inertia), col(params.friction_viscous), col(params.friction_coulomb)], axis=1)
     return jnp.concatenate([links.reshape(-1), jnp.asarray(params.gravity, dtype)])
 
 
 def _call(params, q, qd, tau, ext, h, method, smooth):
-    _register()
+    n = q.shape[-1]
+    _register(n)
     dt = q.dtype
     ops = [pack_params(params, dt), q, qd, tau, ext]  # one arm each; vmap adds the batch dimensions
-    out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 2
-    return tuple(jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="expand_dims")(
+    out = (jax.ShapeDtypeStruct((n,), dt),) * 2
+    return tuple(jax.ffi.ffi_call(_target("step", dt, n), out, vmap_method="expand_dims")(
         *ops, h=np.float64(h), method=np.int64(plant.METHODS.index(method)), smooth=np.float64(smooth)))
 
 
 def _call_vjp(params, q, qd, tau, ext, gq, gqd, h, method, smooth):
     dt = q.dtype
+    n = q.shape[-1]
     ops = [pack_params(params, dt), q, qd, tau, ext, jnp.asarray(gq, dt), jnp.asarray(gqd, dt)]
-    out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 3
-    return tuple(jax.ffi.ffi_call(_VJP_TARGETS[dt], out, vmap_method="expand_dims")(
+    out = (jax.ShapeDtypeStruct((n,), dt),) * 3
+    return tuple(jax.ffi.ffi_call(_target("step_vjp", dt, n), out, vmap_method="expand_dims")(
         *ops, h=np.float64(h), method=np.int64(plant.METHODS.index(method)), smooth=np.float64(smooth)))
 
 
@@ -199,7 +210,7 @@ _step.defvjp(_step_fwd, _step_bwd, symbolic_zeros=True)
 
 def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_smooth=0.0):
     """:func:`marse_jax.plant.step`, compiled (see the module docstring): one arm, q, qd, tau of
-    shape (7,) and ``external`` scalar or (7,), all of one float dtype (``vmap`` for a batch, as
+    shape (n,) and ``external`` scalar or (n,), all of one float dtype (``vmap`` for a batch, as
     with plant.step); ``h``, ``method`` and ``friction_smooth`` are Python numbers."""
     if method not in plant.METHODS:
         raise ValueError(f"step: method={method!r} is not one of {plant.METHODS}")
@@ -207,15 +218,16 @@ def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_
         if not isinstance(v, (int, float, np.floating, np.integer)):
             raise TypeError(f"ffi_plant.step: {name} must be a Python number (it is compiled into the call), got {type(v).__name__}")
     q = jnp.asarray(q)
-    if q.dtype not in _TARGETS:
+    if q.dtype not in DTYPES:
         raise TypeError(f"ffi_plant.step: q has dtype {q.dtype}; the kernel takes float32 or float64")
     dt = q.dtype
+    n = n_joints(params)
     qd, tau, ext = (jnp.asarray(x, dt) for x in (qd, tau, external))
-    ext = jnp.broadcast_to(ext, (N_JOINTS,)) if ext.ndim == 0 else ext
+    ext = jnp.broadcast_to(ext, (n,)) if ext.ndim == 0 else ext
     for name, x in (("q", q), ("qd", qd), ("tau", tau), ("external", ext)):
-        if x.shape != (N_JOINTS,):
-            raise ValueError(f"ffi_plant.step: {name} has shape {x.shape}; expected ({N_JOINTS},) (vmap for a batch)")
-    ok, why = available()
+        if x.shape != (n,):
+            raise ValueError(f"ffi_plant.step: {name} has shape {x.shape}; expected ({n},) for the {n}-joint arm (vmap for a batch)")
+    ok, why = available(n)
     if not ok:
         raise RuntimeError(why)
     return _step(params, q, qd, tau, ext, float(h), method, float(friction_smooth))
@@ -227,10 +239,11 @@ def _inverse_dynamics(params, q, qd, qdd):
 
 
 def _id_call(params, q, qd, qdd):
-    _register()
+    n = q.shape[-1]
+    _register(n)
     dt = q.dtype
-    out = jax.ShapeDtypeStruct((N_JOINTS,), dt)
-    return jax.ffi.ffi_call(_ID_TARGETS[dt], out, vmap_method="expand_dims")(pack_params(params, dt), q, qd, qdd)
+    out = jax.ShapeDtypeStruct((n,), dt)
+    return jax.ffi.ffi_call(_target("id", dt, n), out, vmap_method="expand_dims")(pack_params(params, dt), q, qd, qdd)
 
 
 def _id_fwd(params, q, qd, qdd):
@@ -244,8 +257,9 @@ def _id_bwd(res, g):
     with_params = len(res) == 5
     dt = q.dtype
     g = jnp.asarray(_dense(g), dt)
-    out = (jax.ShapeDtypeStruct((N_JOINTS,), dt),) * 3
-    qb, qdb, qddb = jax.ffi.ffi_call(_ID_VJP_TARGETS[dt], out, vmap_method="expand_dims")(pack_params(params, dt), q, qd, qdd, g)
+    n = q.shape[-1]
+    out = (jax.ShapeDtypeStruct((n,), dt),) * 3
+    qb, qdb, qddb = jax.ffi.ffi_call(_target("id_vjp", dt, n), out, vmap_method="expand_dims")(pack_params(params, dt), q, qd, qdd, g)
     pb = None
     if with_params:
         from .dynamics import inverse_dynamics as xla_id
@@ -260,16 +274,17 @@ _inverse_dynamics.defvjp(_id_fwd, _id_bwd, symbolic_zeros=True)
 
 def inverse_dynamics(params: ArmParams, q, qd, qdd):
     """:func:`marse_jax.inverse_dynamics` (tau = M qdd + C qd + G, eq 2 without friction), compiled:
-    one arm, (7,) operands of one float dtype; ``vmap`` for a batch. Reverse mode in C++ for q, qd,
+    one arm, (n,) operands of one float dtype; ``vmap`` for a batch. Reverse mode in C++ for q, qd,
     qdd (the Newton-Euler recursion's adjoint); the XLA VJP for the parameters."""
     q = jnp.asarray(q)
-    if q.dtype not in _TARGETS:
+    if q.dtype not in DTYPES:
         raise TypeError(f"ffi_plant.inverse_dynamics: q has dtype {q.dtype}; the kernel takes float32 or float64")
+    n = n_joints(params)
     qd, qdd = jnp.asarray(qd, q.dtype), jnp.asarray(qdd, q.dtype)
     for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
-        if x.shape != (N_JOINTS,):
-            raise ValueError(f"ffi_plant.inverse_dynamics: {name} has shape {x.shape}; expected ({N_JOINTS},) (vmap for a batch)")
-    ok, why = available()
+        if x.shape != (n,):
+            raise ValueError(f"ffi_plant.inverse_dynamics: {name} has shape {x.shape}; expected ({n},) for the {n}-joint arm (vmap for a batch)")
+    ok, why = available(n)
     if not ok:
         raise RuntimeError(why)
     return _inverse_dynamics(params, q, qd, qdd)

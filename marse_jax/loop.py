@@ -43,21 +43,21 @@ import jax.numpy as jnp
 from . import backends, draws, dynamics, plant
 from .gradients import Pieces, Whole, Windows, layout
 from .controllers import ControlOptions, Controller, Gains, LawContext, validate_gains
-from .params import N_JOINTS, ArmParams
+from .params import ArmParams, n_joints
 
 MODES = ("continuous", "sampled")
 
 
 class Trajectory(NamedTuple):
-    """One closed-loop run; time on the first axis of every (n, 7) array."""
+    """One closed-loop run; time on the first axis of every (steps, n) array (n joints)."""
 
-    t: jax.Array  # (n,) s
-    q: jax.Array  # (n, 7) joint angles (the link side), rad
-    qd: jax.Array  # (n, 7) joint velocities, rad/s
-    q_des: jax.Array  # (n, 7) reference theta_d
-    e: jax.Array  # (n, 7) tracking error theta_d - theta (of the link side)
-    u: jax.Array  # (n, 7) torque applied to the plant (after saturation), N m
-    s: jax.Array  # (n, 7) sliding variable (zeros for laws without one)
+    t: jax.Array  # (steps,) s
+    q: jax.Array  # (steps, n) joint angles (the link side), rad
+    qd: jax.Array  # (steps, n) joint velocities, rad/s
+    q_des: jax.Array  # (steps, n) reference theta_d
+    e: jax.Array  # (steps, n) tracking error theta_d - theta (of the link side)
+    u: jax.Array  # (steps, n) torque applied to the plant (after saturation), N m
+    s: jax.Array  # (steps, n) sliding variable (zeros for laws without one)
     diverged: jax.Array  # () bool
     diverged_time: jax.Array  # () s, inf if it did not diverge
     diverged_joint: jax.Array  # () int, joint index from 0 (-1 if it did not diverge)
@@ -115,7 +115,7 @@ def _check_continuous_plant(plant_params: ArmParams):
         )
 
 
-def _noise_table(key, n: int, cfg: LoopConfig, dtype):
+def _noise_table(key, n: int, cfg: LoopConfig, dtype, joints: int):
     """The unit normal draws of E(t) for steps 0..n-1, drawn at once (one vectorised draw instead
     of one per step inside the scan: 1 us of a 12 us control step on one CPU core); step k's draw
     is that of ``fold_in(key, k)``, as a per-step draw would be. None without a disturbance.
@@ -123,16 +123,16 @@ def _noise_table(key, n: int, cfg: LoopConfig, dtype):
     the float64 one's disturbance (a float32 draw is another sample, not a rounding of it)."""
     if cfg.disturbance_sigma == 0 or key is None:
         return None
-    shape = () if cfg.disturbance_shared else (N_JOINTS,)
+    shape = () if cfg.disturbance_shared else (joints,)
     wide = jax.dtypes.canonicalize_dtype(jnp.float64)
     return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(key, k), shape, wide))(jnp.arange(n)).astype(dtype)
 
 
-def _disturbance(noise, k, cfg: LoopConfig, dtype, scale=1.0):
+def _disturbance(noise, k, cfg: LoopConfig, dtype, joints: int, scale=1.0):
     """E(t_k) of eq 38: sigma * randn, one draw for all joints (shared) or one per joint."""
     if noise is None:
-        return jnp.zeros(N_JOINTS, dtype)
-    return jnp.broadcast_to(cfg.disturbance_sigma * scale * noise[k], (N_JOINTS,)).astype(dtype)
+        return jnp.zeros(joints, dtype)
+    return jnp.broadcast_to(cfg.disturbance_sigma * scale * noise[k], (joints,)).astype(dtype)
 
 
 def _bad(q, qd, e, cfg: LoopConfig):
@@ -239,13 +239,20 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     n = int(round(duration / h))
     if n < 1:
         raise ValueError(f"duration = {duration} s is shorter than one step of {h} s")
-    q = jnp.zeros(N_JOINTS, dt) if q0 is None else jnp.asarray(q0, dt)
-    v = jnp.zeros(N_JOINTS, dt) if qd0 is None else jnp.asarray(qd0, dt)
+    nj = n_joints(plant_params)
+    if n_joints(nominal) != nj:
+        raise ValueError(f"rollout: the plant has {nj} joints and the controller's model (nominal) {n_joints(nominal)}; "
+                         "build both from one robot")
+    if jnp.shape(gains.kp) != (nj,):
+        raise ValueError(f"rollout: the gains have shape {jnp.shape(gains.kp)} and the arm {nj} joints; make them with "
+                         f"make_gains(..., n_joints={nj})")
+    q = jnp.zeros(nj, dt) if q0 is None else jnp.asarray(q0, dt)
+    v = jnp.zeros(nj, dt) if qd0 is None else jnp.asarray(qd0, dt)
     reference = _in_dtype(reference, dt)
     r0, rd0, rdd0 = reference(jnp.asarray(0.0, dt))
     e0, ed0 = r0 - q, rd0 - v
     st = controller.init(nominal, gains, h, options, e0, ed0)
-    s0 = jnp.zeros(N_JOINTS, dt)
+    s0 = jnp.zeros(nj, dt)
     if cfg.mode == "continuous":
         _check_continuous_plant(plant_params)
         # s(t_0) from the empty history, then e_0 enters the history
@@ -281,7 +288,7 @@ def _rollout(plant_params, nominal, controller, gains, reference, duration, key,
     # before the loop and blocks are counted in samples pushed; then whole blocks (of b steps, or
     # of checkpoint_every rounded up to b), the last one padded past the end.
     head, B, W, n_run = layout(cfg.gradient, n, b, cfg.mode == "continuous")
-    noise = _noise_table(key, n_run, cfg, dt)
+    noise = _noise_table(key, n_run, cfg, dt, nj)
 
     def machinery(plant_params, nominal, gains, consts, noise, disturbance_scale, phi=options.phi):
         """The loop's pieces (step body, flush, runs of steps) over these inputs: built once for
@@ -433,7 +440,7 @@ def _continuous_step(lp: Loop, k, c: LoopState, st):
     law = law.resolve(*model)
     Mp, bp = lp.backend.terms(lp.plant_params, q, v)  # eq 2's M(q) and C(q, qd) qd + G(q) of the plant
     Fp = plant.joint_friction(lp.plant_params, v, cfg.friction_smooth)
-    E = _disturbance(lp.noise, k, cfg, dt, lp.disturbance_scale)
+    E = _disturbance(lp.noise, k, cfg, dt, q.shape[-1], lp.disturbance_scale)
     A = Mp / h + h * law.K_e + law.K_ed
     rhs = Mp @ v / h + law.u_bar + law.K_e @ (r1 - q) + law.K_ed @ rd1 - bp - Fp - E
     v1 = jnp.linalg.solve(A, rhs)
@@ -455,7 +462,7 @@ def _sampled_step(lp: Loop, k, c: LoopState, st):
     dt = q.dtype
     tk = k.astype(dt) * T
     r, rd, rdd = lp.reference(tk)
-    E = _disturbance(lp.noise, k, cfg, dt, lp.disturbance_scale)
+    E = _disturbance(lp.noise, k, cfg, dt, q.shape[-1], lp.disturbance_scale)
     y = plant.backlash(c.y, q, pp.backlash)  # the encoder reading
     ctx = _context(lp.nominal, y, v, r, rd, rdd, cfg.friction_smooth)
     # The update first, and the law read from the updated history where the controller can

@@ -1,4 +1,4 @@
-"""MuJoCo MJCF of the same arm: an independent reference and an alternative plant.
+"""MuJoCo MJCF of an arm (the ETS-MARSE, or any robot file): an independent reference and an alternative plant.
 
 Body i sits in body i-1 at pos = (a_{i-1}, -sin(alpha_{i-1}) d_i, cos(alpha_{i-1}) d_i) with
 orientation RotX(alpha_{i-1}) . RotZ(theta_offset_i); joint i is a hinge about the body's z axis;
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .dynamics import twist
-from .params import N_JOINTS, ArmParams, validate_params
+from .params import ArmParams, n_joints, validate_params
 
 
 # MuJoCo rejects a moving body whose mass or inertia is below mjMINVAL (1e-15), and Table 3 has
@@ -46,6 +46,7 @@ def to_mjcf(
     integrator: str = "Euler",
     joint_damping: bool = False,
     joint_limits: bool = False,
+    name: str = "ets_marse",
 ) -> str:
     """An MJCF string of the arm described by ``params``.
 
@@ -57,7 +58,7 @@ def to_mjcf(
     validate_params(params)
     P = {k: np.asarray(v, dtype=float) for k, v in params._asdict().items()}
     lines = [
-        '<mujoco model="ets_marse">',
+        f'<mujoco model="{name}">',
         '  <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>',
         f'  <option timestep="{timestep!r}" integrator="{integrator}" gravity="{_fmt(P["gravity"])}">',
         '    <flag contact="disable"/>',
@@ -65,7 +66,8 @@ def to_mjcf(
         "  <worldbody>",
     ]
     indent = "    "
-    for i in range(N_JOINTS):
+    n = n_joints(params)
+    for i in range(n):
         al, a, d, off = P["alpha"][i], P["a"][i], P["d"][i], P["theta_offset"][i]
         ca, sa = twist(np.float64(al))  # cos(pi/2) = 0, as in the other forms of the model
         pos = np.array([a, -sa * d, ca * d])
@@ -75,7 +77,7 @@ def to_mjcf(
         attrs = f'name="j{i + 1}" type="hinge" axis="0 0 1"'
         if joint_damping:
             attrs += f' damping="{float(P["friction_viscous"][i])!r}"'
-        if joint_limits:
+        if joint_limits and np.isfinite(P["q_min"][i]) and np.isfinite(P["q_max"][i]):
             attrs += f' range="{_fmt([P["q_min"][i], P["q_max"][i]])}"'
         lines.append(f"{ind2}<joint {attrs}/>")
         m, I = P["mass"][i], P["inertia"][i]
@@ -93,10 +95,10 @@ def to_mjcf(
                     'contype="0" conaffinity="0" mass="0"/>'
                 )
         indent = ind2
-    for i in reversed(range(N_JOINTS)):
+    for i in reversed(range(n)):
         indent = indent[:-2]
         lines.append(f"{indent}</body>")
     lines += ["  </worldbody>", "  <actuator>"]
-    lines += [f'    <motor name="m{i + 1}" joint="j{i + 1}" gear="1"/>' for i in range(N_JOINTS)]
+    lines += [f'    <motor name="m{i + 1}" joint="j{i + 1}" gear="1"/>' for i in range(n)]
     lines += ["  </actuator>", "</mujoco>"]
     return "\n".join(lines) + "\n"

@@ -52,7 +52,7 @@ from jax.custom_derivatives import SymbolicZero
 from . import dynamics as D
 from . import plant
 from .draws import Drawn
-from .params import N_JOINTS, ArmParams
+from .params import ETSMARSE_JOINTS as N_JOINTS, ArmParams  # the kernels are laid out for 7 joints (backends refuses others)
 
 ROWS = 8  # joints padded to a power of two (Triton block shapes)
 BLOCK = 128  # arms per program (the default of backends.pallas)
@@ -488,7 +488,8 @@ def _prepare(*xs):
     xs = [jnp.asarray(x, dt) for x in xs]
     lead = jnp.broadcast_shapes(*(x.shape for x in xs))
     if lead[-1:] != (N_JOINTS,):
-        raise ValueError(f"pallas_plant: joint vectors must end in {N_JOINTS}; got shapes {[x.shape for x in xs]}")
+        raise ValueError(f"pallas_plant: the kernels are laid out for {N_JOINTS} joints (the ETS-MARSE's) and the joint vectors "
+                         f"have shapes {[x.shape for x in xs]}; for another arm use backend 'native' (any device) or 'ffi' (CPU)")
     return [jnp.broadcast_to(x, lead) for x in xs]
 
 

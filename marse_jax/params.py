@@ -1,4 +1,4 @@
-"""Parameters of the ETS-MARSE arm: one pytree, its defaults, its checks.
+"""Parameters of a serial arm (the ETS-MARSE by default): one pytree, its defaults, its checks.
 
 Everything the paper gives (Tables 1-3) and every value it does not give (inertia tensors, COM
 directions, friction, torque limits, backlash) is set here, in :func:`etsmarse_params`, with the
@@ -8,7 +8,10 @@ Conventions
 -----------
 * Modified (Craig) Denavit-Hartenberg, Table 2: frame i = frame i-1 . RotX(alpha_{i-1}) .
   TransX(a_{i-1}) . RotZ(theta_i + theta_offset_i) . TransZ(d_i). Index i-1 of ``alpha``/``a`` is
-  stored at position i-1 of the length-7 arrays, i.e. ``alpha[i]`` is the twist *before* joint i+1.
+  stored at position i-1 of the length-n arrays, i.e. ``alpha[i]`` is the twist *before* joint i+1.
+* n, the number of joints, is the length of the per-joint fields (:func:`n_joints`); every
+  function of the package takes it from there. Other robots come from robot files
+  (:mod:`marse_jax.robots`).
 * ``com[i]`` (3,) and ``inertia[i]`` (3, 3, about the COM) are expressed in link frame i+1.
 * ``gravity`` (3,) is in the base frame 0, whose z axis is joint 1's (vertical) axis.
 * Angles in rad, lengths in m, masses in kg, torques in N m.
@@ -22,11 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-N_JOINTS = 7
+ETSMARSE_JOINTS = 7  # the ETS-MARSE's joint count (Table 2)
 
 
 class ArmParams(NamedTuple):
-    """Physical parameters of a 7-joint serial arm (a JAX pytree; every leaf an array)."""
+    """Physical parameters of an n-joint serial arm of revolute joints (a JAX pytree; every leaf an
+    array; the shapes below for n = 7)."""
 
     alpha: jax.Array  # (7,) modified-DH twist alpha_{i-1}, rad
     a: jax.Array  # (7,) modified-DH length a_{i-1}, m
@@ -40,26 +44,19 @@ class ArmParams(NamedTuple):
     friction_coulomb: jax.Array  # (7,) Coulomb friction level, N m
     backlash: jax.Array  # (7,) total play (width) between motor and link, rad
     torque_limit: jax.Array  # (7,) actuator saturation |tau| <= limit, N m (inf: none)
-    q_min: jax.Array  # (7,) lower joint limit (Table 1), rad
-    q_max: jax.Array  # (7,) upper joint limit (Table 1), rad
+    q_min: jax.Array  # (7,) lower joint limit (Table 1), rad (-inf: none)
+    q_max: jax.Array  # (7,) upper joint limit (Table 1), rad (inf: none)
 
 
-_SHAPES = {
-    "alpha": (N_JOINTS,),
-    "a": (N_JOINTS,),
-    "d": (N_JOINTS,),
-    "theta_offset": (N_JOINTS,),
-    "mass": (N_JOINTS,),
-    "com": (N_JOINTS, 3),
-    "inertia": (N_JOINTS, 3, 3),
-    "gravity": (3,),
-    "friction_viscous": (N_JOINTS,),
-    "friction_coulomb": (N_JOINTS,),
-    "backlash": (N_JOINTS,),
-    "torque_limit": (N_JOINTS,),
-    "q_min": (N_JOINTS,),
-    "q_max": (N_JOINTS,),
-}
+def shapes(n: int) -> dict:
+    """{field: shape} of an n-joint arm."""
+    return {name: (3,) if name == "gravity" else (n, 3) if name == "com" else (n, 3, 3) if name == "inertia" else (n,)
+            for name in ArmParams._fields}
+
+
+def n_joints(params: ArmParams) -> int:
+    """The number of joints n of ``params`` (the length of its per-joint fields; static under jit)."""
+    return int(params.mass.shape[-1])
 
 # Table 3 of the paper.
 TABLE3_MASS = (3.475, 3.737, 0.0, 2.066, 0.0, 0.779, 0.496)
@@ -119,16 +116,16 @@ def etsmarse_params(dtype=jnp.float64, **overrides) -> ArmParams:
     lim = np.radians(np.array(TABLE1_LIMITS_DEG, dtype=float))
     fields = dict(
         alpha=alpha,
-        a=np.zeros(N_JOINTS),
+        a=np.zeros(ETSMARSE_JOINTS),
         d=d,
         theta_offset=offset,
         mass=mass,
         com=com,
         inertia=inertia,
         gravity=np.array(GRAVITY),
-        friction_viscous=np.full(N_JOINTS, FRICTION_VISCOUS),
-        friction_coulomb=np.full(N_JOINTS, FRICTION_COULOMB),
-        backlash=np.full(N_JOINTS, BACKLASH),
+        friction_viscous=np.full(ETSMARSE_JOINTS, FRICTION_VISCOUS),
+        friction_coulomb=np.full(ETSMARSE_JOINTS, FRICTION_COULOMB),
+        backlash=np.full(ETSMARSE_JOINTS, BACKLASH),
         torque_limit=np.array(TORQUE_LIMIT),
         q_min=lim[:, 0],
         q_max=lim[:, 1],
@@ -159,11 +156,15 @@ def validate_params(params: ArmParams) -> ArmParams:
     """
     if not isinstance(params, ArmParams):
         raise TypeError(f"expected ArmParams, got {type(params).__name__}")
-    for name, shape in _SHAPES.items():
+    n = np.shape(params.mass)[0] if np.ndim(params.mass) == 1 else 0
+    if n < 1:
+        raise ValueError(f"ArmParams.mass has shape {np.shape(params.mass)}; give one mass per joint, shape (n,) with n >= 1")
+    for name, shape in shapes(n).items():
         v = np.asarray(getattr(params, name))
         if v.shape != shape:
-            raise ValueError(f"ArmParams.{name} has shape {v.shape}; expected {shape}")
-        finite_ok = np.isfinite(v) | ((name == "torque_limit") & (v == np.inf))
+            raise ValueError(f"ArmParams.{name} has shape {v.shape}; expected {shape} for the {n}-joint arm that "
+                             f"ArmParams.mass describes: give every per-joint field {n} entries")
+        finite_ok = np.isfinite(v) | ((name in ("torque_limit", "q_max")) & (v == np.inf)) | ((name == "q_min") & (v == -np.inf))
         if not np.all(finite_ok):
             raise ValueError(f"ArmParams.{name} contains NaN or inf: {v}; give finite values")
     mass = np.asarray(params.mass)
@@ -176,10 +177,13 @@ def validate_params(params: ArmParams) -> ArmParams:
             raise ValueError(f"ArmParams.{name} = {v} has a negative entry; use values >= 0")
     if np.any(np.asarray(params.torque_limit) <= 0):
         raise ValueError("ArmParams.torque_limit must be > 0 (use inf for no saturation)")
-    if np.any(np.asarray(params.q_min) >= np.asarray(params.q_max)):
-        raise ValueError("ArmParams.q_min must be below ArmParams.q_max on every joint")
+    bad = np.flatnonzero(np.asarray(params.q_min) >= np.asarray(params.q_max))
+    if bad.size:
+        j = int(bad[0])
+        raise ValueError(f"ArmParams.q_min[{j}] = {float(params.q_min[j])} is not below ArmParams.q_max[{j}] = "
+                         f"{float(params.q_max[j])}; give every joint a range with min < max")
     inertia = np.asarray(params.inertia, dtype=float)
-    for i in range(N_JOINTS):
+    for i in range(n):
         I = inertia[i]
         scale = max(np.abs(I).max(), 1e-30)
         if np.abs(I - I.T).max() > 1e-9 * scale:
@@ -212,34 +216,62 @@ def combine_bodies(m1, c1, I1, m2, c2, I2):
     return m, c, shifted(m1, c1, I1) + shifted(m2, c2, I2)
 
 
-# Winter, Biomechanics and Motor Control of Human Movement, Table 4.1.
+class Segment(NamedTuple):
+    """One segment of a person's arm worn by the robot: a solid cylinder fixed to one link."""
+
+    name: str  # e.g. "upper_arm"
+    link: int  # the link that carries it, from 0 (link i+1 of the robot)
+    length: float  # m
+    axis: tuple  # unit vector (3,) along the segment from its proximal joint, in the link's frame
+    mass_fraction: float  # of the body mass (anthropometric table)
+    com_fraction: float  # COM's distance from the proximal end / length
+
+
+class Person(NamedTuple):
+    """How a robot carries a person's arm: its segments and the anthropometric table they use."""
+
+    segments: tuple  # of Segment
+    radius: float = 0.045  # m, every segment's cylinder radius
+    source: str = ""  # the anthropometric table
+
+
+# Winter, Biomechanics and Motor Control of Human Movement, Table 4.1: mass fraction of the body,
+# COM's distance from the proximal joint as a fraction of the segment's length.
 SEGMENT_MASS_FRACTION = {"upper_arm": 0.028, "forearm": 0.016, "hand": 0.006}
 SEGMENT_COM_FRACTION = {"upper_arm": 0.436, "forearm": 0.430, "hand": 0.506}
+WINTER = "Winter, Biomechanics and Motor Control of Human Movement, Table 4.1"
+HAND_LENGTH = 0.19  # m (Winter's hand is wrist to finger tip; the ETS-MARSE's handle is held mid-hand)
+# The ETS-MARSE's person: the upper arm rides on link 2, the forearm on link 4, the hand on link 7 (the
+# handle); the upper arm and forearm are the robot's d_e and d_w long (Table 3).
+ETSMARSE_PERSON = Person(
+    segments=tuple(Segment(name, link, length, axis, SEGMENT_MASS_FRACTION[name], SEGMENT_COM_FRACTION[name])
+                   for name, link, length, axis in (("upper_arm", 1, D_ELBOW, (0.0, -1.0, 0.0)),
+                                                    ("forearm", 3, D_WRIST, (0.0, -1.0, 0.0)),
+                                                    ("hand", 6, HAND_LENGTH, (1.0, 0.0, 0.0)))),
+    radius=0.045, source=WINTER)
 
 
-def add_human_arm(params: ArmParams, body_mass, hand_length=0.19, segment_radius=0.045) -> ArmParams:
-    """Add a person's upper arm, forearm and hand (a body of ``body_mass`` kg) to the links.
+def add_human_arm(params: ArmParams, body_mass, person: Person = ETSMARSE_PERSON) -> ArmParams:
+    """Add a person's arm segments (a body of ``body_mass`` kg) to the links that carry them.
 
-    Segment masses and COM positions follow Winter's anthropometric fractions (upper arm 0.028 at
-    0.436 of its length from the shoulder, forearm 0.016 at 0.430 from the elbow, hand 0.006 at
-    0.506 from the wrist). Segment lengths are the robot's d_e, d_w and ``hand_length``; each segment
-    is a solid cylinder of ``segment_radius``. The upper arm rides on link 2, the forearm on link 4,
-    the hand on link 7 (the handle). Differentiable in ``body_mass``.
+    Each segment of ``person`` has ``mass_fraction * body_mass`` kg, its COM at ``com_fraction *
+    length`` along its axis from the link frame's origin, and the inertia of a solid cylinder of
+    ``person.radius``; it is merged into its link (:func:`combine_bodies`). The default is the
+    ETS-MARSE's person (Winter's fractions: upper arm 0.028 at 0.436 of its length, forearm 0.016
+    at 0.430, hand 0.006 at 0.506; on links 2, 4 and 7). Differentiable in ``body_mass``.
     """
     dt = params.mass.dtype
-    segments = (
-        ("upper_arm", 1, params.d[2], np.array([0.0, -1.0, 0.0])),
-        ("forearm", 3, params.d[4], np.array([0.0, -1.0, 0.0])),
-        ("hand", 6, hand_length, np.array([1.0, 0.0, 0.0])),
-    )
+    r = person.radius
     mass, com, inertia = params.mass, params.com, params.inertia
-    for name, link, length, axis in segments:
-        ms = jnp.asarray(body_mass, dt) * SEGMENT_MASS_FRACTION[name]
-        cs = jnp.asarray(axis, dt) * SEGMENT_COM_FRACTION[name] * length
-        u = jnp.asarray(axis, dt)
+    for seg in person.segments:
+        length = seg.length
+        ms = jnp.asarray(body_mass, dt) * seg.mass_fraction
+        cs = jnp.asarray(seg.axis, dt) * seg.com_fraction * length
+        u = jnp.asarray(seg.axis, dt)
         outer = jnp.outer(u, u)
-        Is = ms * (3 * segment_radius**2 + length**2) / 12 * (jnp.eye(3, dtype=dt) - outer)
-        Is = Is + 0.5 * ms * segment_radius**2 * outer
+        Is = ms * (3 * r**2 + length**2) / 12 * (jnp.eye(3, dtype=dt) - outer)
+        Is = Is + 0.5 * ms * r**2 * outer
+        link = seg.link
         m, c, I = combine_bodies(mass[link], com[link], inertia[link], ms, cs, Is)
         mass, com, inertia = mass.at[link].set(m), com.at[link].set(c), inertia.at[link].set(I)
     return params._replace(mass=mass, com=com, inertia=inertia)

@@ -65,7 +65,7 @@ def backlash(y_prev, x, width):
     return jnp.where(width > 0, jnp.clip(y_prev, x - half, x + half), x)
 
 
-def disturbance(key, shape=(7,), sigma=0.5, dtype=jnp.float64):
+def disturbance(key, shape=(7,), sigma=0.5, dtype=jnp.float64):  # shape: (n,) for n joints
     """External disturbance E(t) = sigma . randn, eq (38) (sigma = 0.5 is the equation's value)."""
     return sigma * jax.random.normal(key, shape, dtype=dtype)
 

@@ -1,6 +1,7 @@
 """Reference trajectories theta_d(t) with their first two derivatives, and a workspace check.
 
-A reference is a pure function ``t -> (r, rd, rdd)``, each (7,), usable inside ``lax.scan``.
+A reference is a pure function ``t -> (r, rd, rdd)``, each (n,) for an n-joint arm, usable inside
+``lax.scan``. Motions of a robot's own (waypoints in its robot file) are :mod:`marse_jax.robots`'.
 """
 from __future__ import annotations
 
@@ -15,11 +16,12 @@ from .params import ArmParams
 Reference = Callable
 
 
-def sine(amplitude=1.0, omega=1.0, offset=0.0) -> Reference:
-    """The paper's theta_d = sin(t) on every joint (defaults), generalised to A sin(w t) + c."""
+def sine(amplitude=1.0, omega=1.0, offset=0.0, n_joints=7) -> Reference:
+    """The paper's theta_d = sin(t) on every joint (defaults; the ETS-MARSE's 7), generalised to
+    A sin(w t) + c on each of ``n_joints``."""
 
     def ref(t):
-        a, w, c = (jnp.broadcast_to(jnp.asarray(x, jnp.result_type(t, float)), (7,)) for x in (amplitude, omega, offset))
+        a, w, c = (jnp.broadcast_to(jnp.asarray(x, jnp.result_type(t, float)), (n_joints,)) for x in (amplitude, omega, offset))
         return c + a * jnp.sin(w * t), a * w * jnp.cos(w * t), -a * w**2 * jnp.sin(w * t)
 
     return ref
@@ -30,14 +32,15 @@ def _min_jerk_profile(s):
 
 
 def waypoints(times, points) -> Reference:
-    """Minimum-jerk segments through joint-space ``points`` (n, 7) at ``times`` (n,), at rest at each.
+    """Minimum-jerk segments through joint-space ``points`` (k, n) at ``times`` (k,), at rest at each.
 
     Before the first time the reference holds the first point, after the last the last point.
     """
     T = jnp.asarray(times, float)
     P = jnp.asarray(points, float)
-    if P.ndim != 2 or P.shape[1] != 7 or P.shape[0] != T.shape[0] or P.shape[0] < 2:
-        raise ValueError(f"waypoints: need n >= 2 times and an (n, 7) array of points, got {T.shape}, {P.shape}")
+    if P.ndim != 2 or P.shape[1] < 1 or P.shape[0] != T.shape[0] or P.shape[0] < 2:
+        raise ValueError(f"waypoints: need k >= 2 times and a (k, n) array of points (one row per time, one column per "
+                         f"joint), got {T.shape}, {P.shape}")
     if not bool(jnp.all(jnp.diff(T) > 0)):
         raise ValueError("waypoints: times must increase strictly")
 
@@ -77,13 +80,13 @@ def hand_to_mouth(time_scale=1.0) -> Reference:
 
 
 def workspace_violations(reference: Reference, params: ArmParams, duration, h=1e-2):
-    """Where ``reference`` leaves Table 1's joint ranges: a list of dicts, one per joint that does
+    """Where ``reference`` leaves the arm's joint ranges (Table 1 for the ETS-MARSE): a list of dicts, one per joint that does
     (joint number from 1, first time, the extreme value in degrees, the range in degrees)."""
     t = np.arange(0.0, duration + 1e-12, h)
     r = np.asarray(jax.vmap(lambda tt: reference(tt)[0])(jnp.asarray(t)))
     lo, hi = np.asarray(params.q_min), np.asarray(params.q_max)
     out = []
-    for j in range(7):
+    for j in range(r.shape[1]):
         bad = (r[:, j] < lo[j] - 1e-9) | (r[:, j] > hi[j] + 1e-9)
         if bad.any():
             k = int(np.argmax(bad))

@@ -19,8 +19,8 @@
 // each acceleration's cotangent by the implicit-function form (lam = M^-1 qdd_bar, tau_bar = lam,
 // (q, qd)_bar = -(dID/d(q, qd))^T lam - F'(qd) lam) with rnea_grad, the recursion's adjoint.
 //
-// Parameter layout per arm (kParams = 136 values), packed by marse_jax.ffi_plant.pack_params:
-//   for each link i = 0..6 (19 values): alpha, a, d, theta_offset, mass, com[3], inertia[9]
+// Parameter layout per arm (kParams = 19 n + 3 values: 136 for n = 7), packed by marse_jax.ffi_plant.pack_params:
+//   for each link i = 0..n-1 (19 values): alpha, a, d, theta_offset, mass, com[3], inertia[9]
 //   (row-major, about the COM, in link frame), friction_viscous, friction_coulomb; then gravity[3].
 #include <cmath>
 #include <cstdint>
@@ -32,7 +32,10 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int kN = 7;
+#ifndef MARSE_N
+#define MARSE_N 7  // the joint count, compiled in (marse_jax.ffi_plant builds one library per n)
+#endif
+constexpr int kN = MARSE_N;
 constexpr int kPerLink = 19;
 constexpr int kParams = kN * kPerLink + 3;
 
@@ -522,7 +525,7 @@ ffi::Error for_each_arm(ffi::Span<const int64_t> out_dims, const ffi::Span<const
                         Fn fn) {
   const int rank = static_cast<int>(out_dims.size()) - 1;
   if (rank < 0 || rank > 8 || out_dims[rank] != kN)
-    return ffi::Error::InvalidArgument("marse plant step: the results must have shape (..., 7)");
+    return ffi::Error::InvalidArgument("marse plant step: the results must have shape (..., n) for the compiled joint count n");
   int64_t n = 1, bdims[8];
   for (int d = 0; d < rank; ++d) bdims[d] = out_dims[d], n *= out_dims[d];
   int64_t stride[NOPS][8];
