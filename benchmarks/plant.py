@@ -9,6 +9,7 @@ single-core figures:
 
     taskset -c 0 .venv/bin/python benchmarks/plant.py            # CPU, one core
     .venv/bin/python benchmarks/plant.py --json results/bench/plant_cpu.json
+    taskset -c 0 .venv/bin/python benchmarks/plant.py --robot puma560 --batches 1   # any robot file (n joints)
 """
 from __future__ import annotations
 
@@ -28,11 +29,17 @@ import marse_jax as mj  # noqa: E402
 from marse_jax.config import atomic_write  # noqa: E402
 
 
+def start(n):
+    """The benchmark's initial angles: the ETS-MARSE's pose for 7 joints, cycled for other n."""
+    return np.resize([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2], n)
+
+
 def bench_ours(params, batch, n_steps, method, dtype, repeats=3, impl="xla"):
     p = jax.tree.map(lambda x: x.astype(dtype), mj.ideal(params))
     h = 1e-3
-    tau = jnp.zeros((batch, 7), dtype)
-    q0 = jnp.tile(jnp.array([0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2], dtype), (batch, 1))
+    n = int(p.mass.shape[0])
+    tau = jnp.zeros((batch, n), dtype)
+    q0 = jnp.tile(jnp.array(start(n), dtype), (batch, 1))
     qd0 = jnp.zeros_like(q0)
     from marse_jax import ffi_plant
 
@@ -69,7 +76,7 @@ def bench_mujoco(params, batch, n_steps, integrator, nthread, repeats=3):
     datas = [mujoco.MjData(model) for _ in range(nthread)]
     state = np.zeros(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
     d = datas[0]
-    d.qpos[:] = [0.3, 0.6, 0.1, 0.9, 0.0, 0.1, 0.2]
+    d.qpos[:] = start(model.nq)
     mujoco.mj_getState(model, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
     init = np.tile(state, (batch, 1))
     ctrl = np.zeros((batch, n_steps, model.nu))
@@ -91,18 +98,22 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 1024])
     ap.add_argument("--method", choices=["rk4", "euler"], default="rk4")
     ap.add_argument("--json", help="also write the results to this JSON file")
+    ap.add_argument("--robot", default="etsmarse", help="a shipped robot (etsmarse, planar2, puma560, panda) or a robot file")
     args = ap.parse_args(argv)
-    params = mj.etsmarse_params()
+    from marse_jax import robots
+
+    params = robots.load(args.robot).arm()
     mj_integrator = {"rk4": "RK4", "euler": "Euler"}[args.method]
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    print(f"# plant step benchmark: {args.method}, h = 1 ms, {args.steps} steps per rollout")
+    print(f"# plant step benchmark: {args.robot} ({int(params.mass.shape[0])} joints), {args.method}, h = 1 ms, {args.steps} steps per rollout")
     print(f"# jax {jax.__version__} on {jax.devices()[0].platform} ({jax.devices()[0].device_kind}), "
           f"{cores} usable core(s), {platform.processor() or platform.machine()}")
     from marse_jax import ffi_plant
 
-    impls = ["xla"] + (["ffi"] if ffi_plant.available()[0] else [])
+    nj = int(params.mass.shape[0])
+    impls = ["xla"] + (["ffi"] if ffi_plant.available(nj)[0] else [])
     if len(impls) == 1:
-        print(f"# ffi step skipped: {ffi_plant.available()[1]}")
+        print(f"# ffi step skipped: {ffi_plant.available(nj)[1]}")
     rows = []
     for batch in args.batches:
         n = max(args.steps // max(1, batch // 64), 50)  # keep large batches short
@@ -119,7 +130,7 @@ def main(argv=None):
         print(line, flush=True)
         rows.append(row)
     if args.json:
-        meta = {"jax": jax.__version__, "device": str(jax.devices()[0]), "cores": cores, "method": args.method}
+        meta = {"jax": jax.__version__, "device": str(jax.devices()[0]), "cores": cores, "method": args.method, "robot": args.robot}
         atomic_write(args.json, json.dumps({"meta": meta, "rows": rows}, indent=1))
 
 

@@ -2,7 +2,7 @@
 
 Two kinds of file:
 * a gain file (``configs/paper.toml``, what ``marse-tune`` writes): ``controller`` and a
-  ``[gains]`` table, each gain one number or a list of 7;
+  ``[gains]`` table, each gain one number or a list of one value per joint (7 for the ETS-MARSE);
 * a tuning config (``configs/default.toml``): ``[scenario]``, ``[loss]``, ``[train]``.
 """
 from __future__ import annotations
@@ -52,7 +52,7 @@ def find_config(path: str, beside: str | None = None) -> str:
 
 DEFAULTS = {  # configs/default.toml's values (tested): a key a config leaves out has the default scenario's value
     "scenario": {
-        "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 10.0, "mode": "sampled",
+        "robot": "etsmarse", "controller": "NCFPIDSMC", "reference": "hand_to_mouth", "duration": 10.0, "mode": "sampled",
         "control_rate": 1000.0, "substeps": 1, "disturbance_sigma": 0.5, "memory_s": 0.25,
         "nominal_body_mass": 75.0, "body_mass": [50.0, 110.0], "friction_scale": [0.5, 1.5],
         "backend": "auto", "integrator": "euler", "gl_block": 64, "unroll": 4, "dtype": "float64", "model_error": 0.0,
@@ -118,8 +118,11 @@ def validate_tuning(cfg: dict) -> dict:
     s, l, t = out["scenario"], out["loss"], out["train"]
     if s["controller"] not in CONTROLLERS:
         _fail("scenario.controller", f"unknown controller {s['controller']!r}", f"use one of {list(CONTROLLERS)}")
-    if s["reference"] not in ("hand_to_mouth", "sine"):
-        _fail("scenario.reference", f"unknown reference {s['reference']!r}", "use 'hand_to_mouth' or 'sine'")
+    robot = scenario_robot(s)
+    n = robot.n_joints
+    if s["reference"] != "sine" and s["reference"] not in robot.motions:
+        _fail("scenario.reference", f"unknown reference {s['reference']!r}: not 'sine' and not a motion of the robot file "
+              f"{robot.source}", f"use 'sine' or one of the robot's motions {sorted(robot.motions)} (its [motions.NAME] tables)")
     if s["mode"] not in ("sampled", "continuous"):
         _fail("scenario.mode", f"unknown mode {s['mode']!r}", "use 'sampled' or 'continuous'")
     names = ("auto",) + backends.NAMES  # (mjx: a model per plant draw, evaluation only; marse-tune refuses it)
@@ -157,9 +160,12 @@ def validate_tuning(cfg: dict) -> dict:
     for k in ("tracking_weight", "effort_weight", "chattering_weight", "workspace_weight"):
         l[k] = _number(f"loss.{k}", l[k], lo=0.0)
     sc = l["tracking_scale"]
-    if not (isinstance(sc, list) and len(sc) == 7):
-        _fail("loss.tracking_scale", f"expected a list of 7 numbers (rad, one per joint), got {sc!r}",
-              "give the RMSE per joint that counts 1 in the tracking term")
+    if not isinstance(sc, list):
+        sc = [_number("loss.tracking_scale", sc, lo=0.0, lo_open=True)] * n
+    if len(sc) != n:
+        where = "the default is the ETS-MARSE's 7; " if "tracking_scale" not in cfg.get("loss", {}) else ""
+        _fail("loss.tracking_scale", f"has {len(sc)} values and the robot {robot.name!r} {n} joints ({where}rad, one per joint)",
+              f"give one number for every joint or a list of {n}: the RMSE per joint that counts 1 in the tracking term")
     l["tracking_scale"] = [_number(f"loss.tracking_scale[{j}]", x, lo=0.0, lo_open=True) for j, x in enumerate(sc)]
     l["risk_fraction"] = _number("loss.risk_fraction", l["risk_fraction"], lo=0.0, hi=1.0)
     if not isinstance(t["init"], str):
@@ -197,8 +203,22 @@ def validate_tuning(cfg: dict) -> dict:
     return out
 
 
-def validate_gains_table(table: dict, where: str = "gains") -> dict:
-    """Check a [gains] table: every gain present, one number or 7, finite, >= 0, mu in (0, 2)."""
+def scenario_robot(s: dict):
+    """The robot a ``[scenario]`` table names (``robot``: a shipped name or a robot file's path),
+    loaded and validated; a bad one raises ConfigError naming ``scenario.robot`` and the field."""
+    from marse_jax import robots
+
+    if not isinstance(s.get("robot"), str):
+        _fail("scenario.robot", f"expected a robot name or file, got {s.get('robot')!r}", f"give one of {robots.shipped_names()} or a path")
+    try:
+        return robots.load(s["robot"])
+    except robots.RobotError as exc:
+        raise ConfigError(f"config key 'scenario.robot': {exc}") from None
+
+
+def validate_gains_table(table: dict, where: str = "gains", n_joints: int | None = None) -> dict:
+    """Check a [gains] table: every gain present, one number or one per joint (``n_joints`` of
+    them where given; else any length, the same for every gain), finite, >= 0, mu in (0, 2)."""
     if not isinstance(table, dict):
         _fail(where, f"expected a table, got {table!r}", "write a [gains] table")
     bad = set(table) - set(GAIN_FIELDS)
@@ -209,11 +229,13 @@ def validate_gains_table(table: dict, where: str = "gains") -> dict:
         if k not in table:
             if GAIN_SPECS[k].default is not None:
                 continue
-            _fail(f"{where}.{k}", "missing", f"give {k} (one number, or a list of 7)")
+            _fail(f"{where}.{k}", "missing", f"give {k} (one number, or a list of one per joint)")
         v = table[k]
         vals = v if isinstance(v, list) else [v]
-        if len(vals) not in (1, 7):
-            _fail(f"{where}.{k}", f"has {len(vals)} values", "give one number or a list of 7 (one per joint)")
+        if n_joints is None and len(vals) > 1:
+            n_joints = len(vals)
+        if len(vals) not in (1, n_joints):
+            _fail(f"{where}.{k}", f"has {len(vals)} values", f"give one number or a list of {n_joints} (one per joint)")
         nums = [_number(f"{where}.{k}", x) for x in vals]
         wrong = GAIN_SPECS[k].check(nums)
         if wrong:
@@ -260,8 +282,8 @@ def apply_overrides(cfg: dict, settings) -> dict:
     return out
 
 
-def load_gain_file(path: str):
-    """(controller name, validated gains table) of a gain file."""
+def load_gain_file(path: str, n_joints: int | None = None):
+    """(controller name, validated gains table) of a gain file (``n_joints``: the arm's, when known)."""
     doc = load_toml(path)
     unknown = set(doc) - {"controller", "gains", "meta"}
     if unknown:
@@ -271,7 +293,7 @@ def load_gain_file(path: str):
         _fail("controller", f"unknown controller {name!r} in {path}", f"use one of {list(CONTROLLERS)}")
     if "gains" not in doc:
         _fail("gains", f"missing in {path}", "add a [gains] table")
-    return name, validate_gains_table(doc["gains"])
+    return name, validate_gains_table(doc["gains"], n_joints=n_joints)
 
 
 def toml_value(v):

@@ -121,10 +121,10 @@ GAIN_KEYS = tuple(k for k in GAIN_FIELDS if not isinstance(GAIN_SPECS[k].default
 FOLLOWERS = {k: s.default for k, s in GAIN_SPECS.items() if isinstance(s.default, str)}  # {gain: the gain it follows}
 
 
-def paper_gains(dtype=jnp.float64) -> Gains:
-    """The paper's simulation gains (section 'Simulation results')."""
+def paper_gains(dtype=jnp.float64, n_joints: int = ETSMARSE_JOINTS) -> Gains:
+    """The paper's simulation gains (section 'Simulation results'), the same on each joint."""
     v = dict(kp=150.0, ki=30.0, kd=80.0, mu=1.5, alpha=30.0, lam=15.0, ks=25.0)
-    return make_gains(dtype, **v)
+    return make_gains(dtype, n_joints, **v)
 
 
 def make_gains(dtype=jnp.float64, n_joints: int = ETSMARSE_JOINTS, **values) -> Gains:

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import ArmParams, add_human_arm, scale_params
+from .params import ArmParams, scale_params
 
 VARYING = ("mass", "com", "inertia", "friction_viscous", "friction_coulomb")
 
@@ -206,16 +206,16 @@ def sample_indexed(key, index, sc) -> Draws:
 
 def plant_family(sc) -> Family:
     """The scenario's plants as a Family of z = (body mass, friction scale):
-    ``scale_params(add_human_arm(sc.robot, z[0]), 1, z[1])``."""
+    ``scale_params(sc.wear(sc.robot, z[0]), 1, z[1])`` (the person's arm of the scenario's robot)."""
     mid = lambda r: 0.5 * (r[0] + r[1])
-    return Family(lambda z: scale_params(add_human_arm(sc.robot, z[0]), 1.0, z[1]), 2,
+    return Family(lambda z: scale_params(sc.wear(sc.robot, z[0]), 1.0, z[1]), 2,
                   scale=(mid(sc.body_mass), mid(sc.friction_scale)))
 
 
 def model_family(sc) -> Family:
     """The controller's models as a Family of z = (mass error,): the nominal person's arm with every
     mass and inertia times (1 + z[0])."""
-    return Family(lambda z: scale_params(add_human_arm(sc.robot, sc.nominal_body_mass), 1.0 + z[0], 1.0), 1,
+    return Family(lambda z: scale_params(sc.wear(sc.robot, sc.nominal_body_mass), 1.0 + z[0], 1.0), 1,
                   scale=(max(sc.model_error, 0.1),))
 
 

@@ -7,7 +7,8 @@ accelerations to torques, one column per joint, the form the Pallas kernels shar
 csrc/plant_step.cc, uses the composite-rigid-body algorithm); forward dynamics is an unrolled
 Cholesky solve of the two.
 
-Eq (2):  M(q) qdd + C(q, qd) qd + G(q) + F(q, qd) + E(t) = tau.
+Eq (2):  M(q) qdd + C(q, qd) qd + G(q) + F(q, qd) + E(t) = tau, M including the rotors' armature
+(``ArmParams.armature``, on its diagonal; zero for the ETS-MARSE).
 """
 from __future__ import annotations
 
@@ -282,6 +283,23 @@ def _stack_matrix(rows):
     return jnp.stack(jnp.broadcast_arrays(*flat)).reshape(len(rows), len(rows[0]), *jnp.shape(flat[0]))
 
 
+def _armature(params: ArmParams):
+    """The per-joint armature as scalars, a concrete zero as the structural 0.0 (no operation: an
+    arm without rotors -- the ETS-MARSE -- compiles to the same program as before the field)."""
+    a = params.armature
+    n = n_joints(params)
+    try:
+        v = np.asarray(a)
+    except jax.errors.TracerArrayConversionError:
+        return [a[i] for i in range(n)]
+    return [0.0 if v[i] == 0 else a[i] for i in range(n)]
+
+
+def _with_armature(M, arm):
+    """M (nested lists) + diag(armature), eq 2's M of an arm with geared motors."""
+    return [[_sum([x, arm[i]]) if i == j else x for j, x in enumerate(row)] for i, row in enumerate(M)]
+
+
 def _split(v, n, name="qd"):
     if jnp.shape(v) != (n,):
         raise ValueError(f"{name} has shape {jnp.shape(v)}; give one value per joint of the {n}-joint arm, shape ({n},)")
@@ -294,7 +312,9 @@ def _g(params):
 
 def _inverse_dynamics(params: ArmParams, q, qd, qdd):
     n = n_joints(params)
-    return jnp.stack(_newton_euler(_links(params, q), _split(qd, n), _split(qdd, n, "qdd"), _g(params)))
+    qdd_ = _split(qdd, n, "qdd")
+    tau = _newton_euler(_links(params, q), _split(qd, n), qdd_, _g(params))
+    return jnp.stack([_sum([t, _mul(a, x)]) for t, a, x in zip(tau, _armature(params), qdd_)])
 
 
 @jax.custom_vjp
@@ -352,14 +372,14 @@ def gravity_torques(params: ArmParams, q):
 
 def mass_matrix(params: ArmParams, q):
     """Joint-space inertia M(q) (n, n) of eq (2), symmetric positive definite."""
-    return _stack_matrix(_mass_matrix_entries(_links(params, q)))
+    return _stack_matrix(_with_armature(_mass_matrix_entries(_links(params, q)), _armature(params)))
 
 
 @jax.checkpoint  # see inverse_dynamics
 def dynamics_terms(params: ArmParams, q, qd):
     """(M(q), C(q, qd) qd + G(q)) in one pass over the links."""
     links = _links(params, q)
-    M = _mass_matrix_entries(links)
+    M = _with_armature(_mass_matrix_entries(links), _armature(params))
     b = _newton_euler(links, _split(qd, len(links)), None, _g(params))
     return _stack_matrix(M), jnp.stack(b)
 
@@ -370,7 +390,7 @@ def _forward_dynamics(params: ArmParams, q, qd, tau):
     b = _newton_euler(links, _split(qd, n), None, _g(params))
     _split(tau, n, "tau")
     rhs = [tau[i] - b[i] for i in range(n)]
-    M = _mass_matrix_entries(links)
+    M = _with_armature(_mass_matrix_entries(links), _armature(params))
     return jnp.stack(_cholesky_solve(M, rhs)), M
 
 

@@ -50,7 +50,7 @@ _HANDLERS = {"step": "MarsePlantStep", "step_vjp": "MarsePlantStepVjp", "id": "M
 
 def n_packed(n: int) -> int:
     """kParams of plant_step.cc compiled for n joints."""
-    return n * 19 + 3
+    return n * 20 + 3
 
 
 def _target(kind: str, dtype, n: int) -> str:
@@ -130,14 +130,14 @@ def available(n: int = 7) -> tuple[bool, str]:
 
 
 def pack_params(params: ArmParams, dtype=None):
-    """One arm's parameter vector of plant_step.cc, shape (19 n + 3,): per link alpha, a, d,
-    theta_offset, mass, com[3], inertia[9] (row-major), friction_viscous, friction_coulomb;
+    """One arm's parameter vector of plant_step.cc, shape (20 n + 3,): per link alpha, a, d,
+    theta_offset, mass, com[3], inertia[9] (row-major), friction_viscous, friction_coulomb, armature;
     then gravity[3]."""
     dtype = dtype or params.mass.dtype
     n = n_joints(params)
     col = lambda x: jnp.asarray(x, dtype).reshape(n, -1)
     links = jnp.concatenate([col(params.alpha), col(params.a), col(params.d), col(params.theta_offset), col(params.mass),
-                             col(params.com), col(params.inertia), col(params.friction_viscous), col(params.friction_coulomb)], axis=1)
+                             col(params.com), col(params.inertia), col(params.friction_viscous), col(params.friction_coulomb), col(params.armature)], axis=1)
     return jnp.concatenate([links.reshape(-1), jnp.asarray(params.gravity, dtype)])
 
 

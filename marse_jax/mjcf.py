@@ -75,6 +75,8 @@ def to_mjcf(
         lines.append(f'{indent}<body name="link{i + 1}" pos="{_fmt(pos)}" quat="{_fmt(quat)}">')
         ind2 = indent + "  "
         attrs = f'name="j{i + 1}" type="hinge" axis="0 0 1"'
+        if P["armature"][i] != 0:
+            attrs += f' armature="{float(P["armature"][i])!r}"'
         if joint_damping:
             attrs += f' damping="{float(P["friction_viscous"][i])!r}"'
         if joint_limits and np.isfinite(P["q_min"][i]) and np.isfinite(P["q_max"][i]):

@@ -112,9 +112,9 @@ def trajectories(sc, gains, seed: int, indices):
     return d, jax.jit(jax.vmap(one, in_axes=axes))(d, plant, nominal, models)
 
 
-def chunk_memory(chunk: int, duration: float, control_rate: float, memory_s: float, dtype: str) -> tuple:
+def chunk_memory(chunk: int, duration: float, control_rate: float, memory_s: float, dtype: str, n_joints: int = 7) -> tuple:
     """(bytes a chunk of rollouts needs, bytes this machine has): the chunk's trajectories (t, q, qd,
-    q_des, e, u, s: 43 numbers a step) and its GL history."""
+    q_des, e, u, s: 1 + 6 n numbers a step for n joints) and its GL history (8 n numbers per sample)."""
     width = 8 if dtype == "float64" else 4
-    need = chunk * (duration * control_rate * 43 + 7 * 8 * memory_s * control_rate) * width
+    need = chunk * (duration * control_rate * (1 + 6 * n_joints) + n_joints * 8 * memory_s * control_rate) * width
     return need, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")

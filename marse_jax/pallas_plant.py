@@ -351,7 +351,7 @@ def _params_from(rows, dtype, friction=True):
     return ArmParams(alpha=rows[0], a=rows[1], d=rows[2], theta_offset=rows[3], gravity=jnp.stack([r[..., 0] for r in rows[4:7]], -1),
                      mass=rows[7], com=jnp.stack(rows[8:11], -1), inertia=jnp.stack(rows[11:20], -1).reshape(lead + (N_JOINTS, 3, 3)),
                      friction_viscous=rows[20] if friction else z, friction_coulomb=rows[21] if friction else z,
-                     backlash=z, torque_limit=z, q_min=z, q_max=z)
+                     backlash=z, torque_limit=z, q_min=z, q_max=z, armature=z)
 
 
 def _kinematic_rows(K, like):
@@ -519,7 +519,15 @@ def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=No
 
 def _sources(params, dynamic, dt, friction):
     """(key, kin, family, operand rows) of the parameters (ArmParams or a draws.Drawn): see _keys;
-    a Drawn's family is compiled in and its z are the rows (z_k repeated over the joints)."""
+    a Drawn's family is compiled in and its z are the rows (z_k repeated over the joints). The kernels
+    have no rotor armature: a concrete nonzero one is refused (a traced one is not read)."""
+    arm = (params.family.base if isinstance(params, Drawn) else params).armature
+    try:
+        nonzero = bool(np.any(np.asarray(arm) != 0))
+    except jax.errors.TracerArrayConversionError:
+        nonzero = False
+    if nonzero:
+        raise ValueError("pallas_plant: the kernels model no rotor armature and this arm has one; use backend 'native' or 'ffi'")
     if isinstance(params, Drawn):
         z = jnp.asarray(params.z, dt)
         return None, None, params.family, [jnp.broadcast_to(z[..., k, None], z.shape[:-1] + (N_JOINTS,)) for k in range(z.shape[-1])]

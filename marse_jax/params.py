@@ -46,6 +46,7 @@ class ArmParams(NamedTuple):
     torque_limit: jax.Array  # (7,) actuator saturation |tau| <= limit, N m (inf: none)
     q_min: jax.Array  # (7,) lower joint limit (Table 1), rad (-inf: none)
     q_max: jax.Array  # (7,) upper joint limit (Table 1), rad (inf: none)
+    armature: jax.Array  # (7,) rotor inertia reflected to the joint (J_m G^2 of a geared motor), kg m^2; adds to M's diagonal
 
 
 def shapes(n: int) -> dict:
@@ -129,6 +130,7 @@ def etsmarse_params(dtype=jnp.float64, **overrides) -> ArmParams:
         torque_limit=np.array(TORQUE_LIMIT),
         q_min=lim[:, 0],
         q_max=lim[:, 1],
+        armature=np.zeros(ETSMARSE_JOINTS),  # the paper's eq 2 has none
     )
     unknown = set(overrides) - set(fields)
     if unknown:
@@ -171,7 +173,7 @@ def validate_params(params: ArmParams) -> ArmParams:
     if np.any(mass < 0):
         i = int(np.argmin(mass))
         raise ValueError(f"ArmParams.mass[{i}] = {mass[i]} is negative; masses must be >= 0 kg")
-    for name in ("friction_viscous", "friction_coulomb", "backlash"):
+    for name in ("friction_viscous", "friction_coulomb", "backlash", "armature"):
         v = np.asarray(getattr(params, name))
         if np.any(v < 0):
             raise ValueError(f"ArmParams.{name} = {v} has a negative entry; use values >= 0")

@@ -16,6 +16,7 @@ A robot file (``robots/NAME.toml``, shipped with the package like ``configs/``; 
     friction_coulomb = [...]       # N m
     backlash = [...]               # rad, total play between motor and link
     torque_limit = [...]           # N m (inf: no saturation)
+    armature = [...]               # kg m^2, the rotor's inertia reflected to the joint (J_m G^2); adds to M's diagonal
     [links]
     mass = [...]                   # kg (0: a massless link, with zero inertia)
     com = [[x, y, z], ...]         # m, in link frame i of the file's convention
@@ -53,7 +54,7 @@ import numpy as np
 from .params import ArmParams, Person, Segment, validate_params
 
 JOINT_KEYS = ("alpha", "a", "d", "theta_offset", "q_min", "q_max", "friction_viscous", "friction_coulomb", "backlash",
-              "torque_limit")
+              "torque_limit", "armature")
 LINK_KEYS = ("mass", "com", "inertia")
 SEGMENT_KEYS = ("link", "length", "axis", "mass_fraction", "com_fraction")
 
@@ -180,7 +181,7 @@ def from_dict(doc: dict, where: str = "<robot>") -> Robot:
     params = ArmParams(alpha=joints["alpha"], a=joints["a"], d=joints["d"], theta_offset=joints["theta_offset"], mass=mass,
                        com=com, inertia=inertia, gravity=gravity, friction_viscous=joints["friction_viscous"],
                        friction_coulomb=joints["friction_coulomb"], backlash=joints["backlash"],
-                       torque_limit=joints["torque_limit"], q_min=joints["q_min"], q_max=joints["q_max"])
+                       torque_limit=joints["torque_limit"], q_min=joints["q_min"], q_max=joints["q_max"], armature=joints["armature"])
     try:
         validate_params(params)
     except ValueError as exc:
@@ -191,7 +192,7 @@ def from_dict(doc: dict, where: str = "<robot>") -> Robot:
 
 
 _JOINT_DEFAULTS = {"theta_offset": 0.0, "q_min": -math.inf, "q_max": math.inf, "friction_viscous": 0.0,
-                   "friction_coulomb": 0.0, "backlash": 0.0, "torque_limit": math.inf}
+                   "friction_coulomb": 0.0, "backlash": 0.0, "torque_limit": math.inf, "armature": 0.0}
 
 
 def _check_physics(where, mass, inertia, joints):
@@ -211,7 +212,7 @@ def _check_physics(where, mass, inertia, joints):
                   "(I1 + I2 >= I3)", "no rigid body has them; check the tensor and its frame")
         if m == 0 and np.abs(I).max() > 0:
             _fail(where, f"links.inertia[{i}]", "nonzero for a massless link", "give zeros, or the link's mass")
-    for k in ("friction_viscous", "friction_coulomb", "backlash"):
+    for k in ("friction_viscous", "friction_coulomb", "backlash", "armature"):
         bad = np.flatnonzero(~(joints[k] >= 0) | ~np.isfinite(joints[k]))
         if bad.size:
             _fail(where, f"joints.{k}[{bad[0]}]", f"{joints[k][bad[0]]}", "give a finite value >= 0")
@@ -328,10 +329,11 @@ def from_mjcf(path: str, name: str | None = None) -> Robot:
     parallel axes take the normal through the previous origin, intersecting ones their cross
     product); each body's inertial data are mapped into its joint's frame, bodies welded to a moving
     body are merged into it, and gravity is expressed in frame 0 (z along joint 1's axis). Joint
-    ``damping`` and ``frictionloss`` become viscous and Coulomb friction, a limited joint's ``range``
+    ``damping``, ``frictionloss`` and ``armature`` become viscous and Coulomb friction and the rotor
+    inertia, a limited joint's ``range``
     its limits, a motor's ``ctrlrange`` times its gear (or ``forcerange``) its torque limit.
     Refused, naming the element: a slide, ball or free joint, a body with more than one joint, a
-    branch of moving bodies, a joint's ``armature`` or ``springref``/``stiffness`` (not modelled),
+    branch of moving bodies, a joint's ``stiffness`` (springs are not modelled),
     no hinge at all."""
     import mujoco
 
@@ -350,9 +352,6 @@ def from_mjcf(path: str, name: str | None = None) -> Robot:
         if model.jnt_stiffness[j] != 0:
             raise RobotError(f"MJCF {where!r}: joint {jname(j)!r} has stiffness {model.jnt_stiffness[j]}; joint springs are not "
                              "modelled -- remove it")
-        if model.dof_armature[model.jnt_dofadr[j]] != 0:
-            raise RobotError(f"MJCF {where!r}: joint {jname(j)!r} has armature {model.dof_armature[model.jnt_dofadr[j]]}; rotor "
-                             "inertia is not modelled -- remove it (or add it to the link's inertia about the axis)")
     if model.njnt == 0:
         raise RobotError(f"MJCF {where!r}: no hinge joint; give a chain of revolute joints")
     moving = [b for b in range(1, model.nbody) if model.body_jntnum[b] > 0]
@@ -413,6 +412,7 @@ def from_mjcf(path: str, name: str | None = None) -> Robot:
     dof = [model.jnt_dofadr[j] for j in jnt]
     fv = np.array([model.dof_damping[k] for k in dof])
     fc = np.array([model.dof_frictionloss[k] for k in dof])
+    arm = np.array([model.dof_armature[k] for k in dof])
     lo = np.array([model.jnt_range[j][0] if model.jnt_limited[j] else -math.inf for j in jnt])
     hi = np.array([model.jnt_range[j][1] if model.jnt_limited[j] else math.inf for j in jnt])
     limit = np.full(n, math.inf)
@@ -432,7 +432,7 @@ def from_mjcf(path: str, name: str | None = None) -> Robot:
     # the MJCF's q = 0 is the DH frames' q = 0 by construction (theta_offset), and its joint angle is
     # the DH one up to the axis' sign: _dh_frames keeps MuJoCo's axis direction as z_i.
     params = ArmParams(alpha=alpha, a=a, d=d, theta_offset=offset, mass=mass, com=com, inertia=inertia, gravity=gravity,
-                       friction_viscous=fv, friction_coulomb=fc, backlash=np.zeros(n), torque_limit=limit, q_min=lo, q_max=hi)
+                       friction_viscous=fv, friction_coulomb=fc, backlash=np.zeros(n), torque_limit=limit, q_min=lo, q_max=hi, armature=arm)
     try:
         validate_params(params)
     except ValueError as exc:

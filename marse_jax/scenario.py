@@ -17,13 +17,12 @@ import jax.numpy as jnp
 
 from . import backends
 from . import references as RF
+from . import robots
 from .controllers import ControlOptions, Controller, get_controller
 from .cost import Cost, make_cost
 from .gradients import Whole, Windows
 from .loop import LoopConfig
-from .params import ArmParams, add_human_arm, etsmarse_params
-
-REFERENCES = {"hand_to_mouth": RF.hand_to_mouth, "sine": RF.sine}  # scenario.reference's names
+from .params import ArmParams, Person, add_human_arm, n_joints
 
 
 class Scenario(NamedTuple):
@@ -35,16 +34,26 @@ class Scenario(NamedTuple):
     duration: float  # s per rollout
     loop: LoopConfig  # its disturbance_sigma is the fixed level, or 1 where the level is drawn (disturbance_scale)
     options: ControlOptions
-    robot: ArmParams  # the exoskeleton without a person, in the scenario's dtype (continuous mode: no saturation or backlash)
+    robot: ArmParams  # the robot without a person, in the scenario's dtype (continuous mode: no saturation or backlash)
     nominal: ArmParams  # the controller's model: the robot with a nominal_body_mass person (before any model error)
     nominal_body_mass: float  # kg
-    body_mass: tuple  # (low, high) kg: the person of a draw, uniform
+    body_mass: tuple  # (low, high) kg: the person of a draw, uniform (no effect on a robot no person wears)
     friction_scale: tuple  # (low, high): the plant's friction scale of a draw, uniform
     disturbance_sigma: tuple  # (low, high) N m: E(t)'s level of a draw (eq 38), uniform; low == high: fixed
     model_error: float  # the model's masses and inertias off by (1 + err), err uniform in [-model_error, model_error]
     cost: Cost  # the weights of a rollout's cost (marse_jax.cost)
     backend: object  # a marse_jax.backends.Plant, or "mjx" (a model per draw: marse_jax.evaluation)
     q0: object = None  # initial joint angles; None: at rest on the reference's first pose
+    person: Person | None = None  # how the robot carries a person (its robot file's [person]); None: it carries none
+
+    def wear(self, params: ArmParams, body_mass) -> ArmParams:
+        """``params`` with a person of ``body_mass`` kg on it (:func:`marse_jax.params.add_human_arm`
+        with the robot's person), or unchanged for a robot no person wears."""
+        return params if self.person is None else add_human_arm(params, body_mass, self.person)
+
+    @property
+    def n_joints(self) -> int:
+        return n_joints(self.robot)
 
     @property
     def sigma_drawn(self) -> bool:
@@ -70,13 +79,23 @@ def resolve_backend(backend: str, mode: str):
     return backends.get(backends.auto(mode) if backend == "auto" else backend)
 
 
-def robot_of(mode: str, dtype) -> ArmParams:
-    """The ETS-MARSE without a person, in ``dtype``; the continuous mode (the paper's idealised
-    loop) has no torque saturation and no backlash."""
-    robot = etsmarse_params(dtype=dtype)
+def robot_of(robot: robots.Robot, mode: str, dtype) -> ArmParams:
+    """The robot's parameters without a person, in ``dtype``; the continuous mode (the paper's
+    idealised loop) has no torque saturation and no backlash."""
+    params = robot.arm(dtype)
     if mode == "continuous":
-        robot = robot._replace(torque_limit=jnp.full(7, jnp.inf, dtype), backlash=jnp.zeros(7, dtype))
-    return robot
+        n = robot.n_joints
+        params = params._replace(torque_limit=jnp.full(n, jnp.inf, dtype), backlash=jnp.zeros(n, dtype))
+    return params
+
+
+def reference_of(robot: robots.Robot, name: str):
+    """``scenario.reference``: "sine" (the paper's sin t on every joint) or a motion of the robot's
+    file (minimum-jerk waypoints: the ETS-MARSE's "hand_to_mouth")."""
+    if name == "sine":
+        return RF.sine(n_joints=robot.n_joints)
+    times, points = robot.motions[name]
+    return RF.waypoints(times, points)
 
 
 def sigma_range(v) -> tuple:
@@ -94,7 +113,8 @@ def make_scenario(cfg: dict, mode: str | None = None, dtype: str | None = None, 
     s, t = cfg["scenario"], cfg.get("train", {})
     mode = mode or s["mode"]
     dt = jnp.dtype(dtype or s["dtype"])
-    robot = robot_of(mode, dt)
+    arm = robots.load(s["robot"])
+    robot = robot_of(arm, mode, dt)
     window = int(round(t.get("grad_window_s", 0.0) * s["control_rate"]))
     every = t.get("checkpoint_every", 0)
     gradient = Windows(window, every, t.get("parallel_windows", False), t.get("window_sample", 0)) if window else Whole(every)
@@ -102,10 +122,12 @@ def make_scenario(cfg: dict, mode: str | None = None, dtype: str | None = None, 
     loop = LoopConfig(mode=mode, h=1.0 / s["control_rate"], substeps=s["substeps"], disturbance_sigma=lo if lo == hi else 1.0,
                       integrator=s["integrator"] if mode == "sampled" else "rk4", unroll=s["unroll"],
                       gradient=gradient, friction_smooth=t.get("friction_smooth", 0.0))
+    wear = lambda p, m: p if arm.person is None else add_human_arm(p, m, arm.person)
     return Scenario(
-        controller=controller or get_controller(s["controller"]), reference=REFERENCES[s["reference"]](),
+        controller=controller or get_controller(s["controller"]), reference=reference_of(arm, s["reference"]),
         duration=s["duration"], loop=loop, options=ControlOptions(memory_s=s["memory_s"], gl_block=s["gl_block"]),
-        robot=robot, nominal=add_human_arm(robot, s["nominal_body_mass"]), nominal_body_mass=s["nominal_body_mass"],
+        robot=robot, nominal=wear(robot, s["nominal_body_mass"]), nominal_body_mass=s["nominal_body_mass"],
         body_mass=tuple(s["body_mass"]), friction_scale=tuple(s["friction_scale"]), disturbance_sigma=(lo, hi),
         model_error=s["model_error"], cost=make_cost(cfg["loss"], t), backend=resolve_backend(s["backend"], mode),
+        person=arm.person,
     )

@@ -266,8 +266,9 @@ def test_twist_has_the_exact_zeros_and_nothing_else_moves():
 
 
 def test_public_functions_refuse_wrong_sizes_naming_the_argument():
-    """A 6-vector or a 6-joint ArmParams would be indexed silently (JAX clamps indices); batched q
-    would be read as one state. Each is refused at trace time, naming what is wrong."""
+    """A 6-vector for a 7-joint arm, a 7-vector for a 6-joint arm or parameters of mixed lengths
+    would be indexed silently (JAX clamps indices); batched q would be read as one state. Each is
+    refused at trace time, naming what is wrong."""
     import marse_jax as mj
 
     p = mj.etsmarse_params()
@@ -276,8 +277,9 @@ def test_public_functions_refuse_wrong_sizes_naming_the_argument():
     cases = [
         (lambda: mj.forward_dynamics(p, z7, z6, z7), "qd"), (lambda: mj.forward_dynamics(p, z7, z7, z6), "tau"),
         (lambda: mj.bias_forces(p, z7, z6), "qd"), (lambda: mj.mass_matrix(p, jnp.zeros((2, 7))), "q has shape"),
-        (lambda: mj.mass_matrix(six, z7), "params.mass"), (lambda: mj.gravity_torques(six, z7), "params.mass"),
-        (lambda: mj.forward_kinematics(six, z7), "params.mass"), (lambda: mj.inverse_dynamics(p, z7, z7, z6), "qdd"),
+        (lambda: mj.mass_matrix(six, z7), "6-joint arm"), (lambda: mj.gravity_torques(six, z7), "6-joint arm"),
+        (lambda: mj.forward_kinematics(six, z7), "6-joint arm"), (lambda: mj.inverse_dynamics(p, z7, z7, z6), "qdd"),
+        (lambda: mj.mass_matrix(p._replace(mass=p.mass[:6]), z7), r"params.com has shape \(7, 3\); params.mass makes this a 6-joint"),
         (lambda: jax.jit(mj.forward_dynamics)(p, z7, z6, z7), "qd"),
     ]
     for f, words in cases:

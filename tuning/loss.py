@@ -27,7 +27,7 @@ from marse_jax.sharding import vmap_sharded  # each device its slice of the batc
 
 
 def to_theta(gains: Gains, tune, per_joint: bool):
-    """Unconstrained parameters of the tuned gains: {name: (7,) or ()} (each gain's GainSpec map)."""
+    """Unconstrained parameters of the tuned gains: {name: (n,) or ()} (each gain's GainSpec map)."""
     out = {}
     for k in tune:
         v = jnp.asarray(getattr(gains, k))
@@ -40,7 +40,7 @@ def from_theta(theta, base: Gains) -> Gains:
     ``base``'s dtype."""
     vals = base._asdict()
     for k, z in theta.items():
-        vals[k] = jnp.broadcast_to(GAIN_SPECS[k].from_unconstrained(z), (7,)).astype(vals[k].dtype)
+        vals[k] = jnp.broadcast_to(GAIN_SPECS[k].from_unconstrained(z), jnp.shape(vals[k])).astype(vals[k].dtype)
     for k, leader in FOLLOWERS.items():  # mu_s follows mu where it is not tuned itself
         if leader in theta and k not in theta:
             vals[k] = vals[leader]

@@ -6,7 +6,7 @@ of ``benchmarks/tuner_vs_baselines.py`` minimise.
     jax.grad(obj.loss)(obj.theta0, key)                  # its gradient, (49,)
     obj.evaluate(theta, obj.heldout_key, 64)             # held-out per-rollout costs
     obj.scores(mj.paper_gains(), obj.heldout_key, 64)    # held-out per-draw costs, terms, metrics of any gains
-    obj.gains(theta)                                     # {"kp": (7,), ...}: a gain file's [gains]
+    obj.gains(theta)                                     # {"kp": (n,), ...}: a gain file's [gains]
 
 ``theta`` is a 1-D vector in the optimiser's space (tuning/loss.py): the log of every tuned positive
 gain and the log-odds of mu on its tuning range (controllers.GAIN_SPECS), per joint or one per gain (``train.per_joint``), in
@@ -39,15 +39,15 @@ class Objective(NamedTuple):
     evaluate: Callable  # (theta, key, n) -> (n,) float64 per-rollout costs, exact sign, exact plant; diverged: DIVERGED_COST
     population: Callable  # (thetas (m, P), key, n) -> (m, n): every candidate on the same n draws (common random numbers), as evaluate
     scores: Callable  # (gains, key, n) -> {name: (n, ...)} per-draw scores (marse_jax.evaluation.scores) of any Gains, as evaluate
-    gains: Callable  # theta -> {name: (7,) array} for every gain (a gain file's [gains] table)
-    theta: Callable  # {name: number or (7,)} -> theta (untuned names must equal the initial ones' or are ignored)
+    gains: Callable  # theta -> {name: (n,) array} for every gain (a gain file's [gains] table; n joints)
+    theta: Callable  # {name: number or (n,)} -> theta (untuned names must equal the initial ones' or are ignored)
     heldout_key: jax.Array  # the key of the held-out draws (disjoint from the training keys: marse_jax.streams)
     scenario: Scenario  # the training rollouts' scenario
     base: mj.Gains  # the initial gains
 
 
-def _layout(tune, per_joint):
-    size = 7 if per_joint else 1
+def _layout(tune, per_joint, n_joints):
+    size = n_joints if per_joint else 1
     return [(k, size) for k in tune]
 
 
@@ -75,17 +75,18 @@ def make_objective(config, init: dict | None = None, controller: Controller | No
         path = C.find_config(str(config))
         cfg = C.validate_tuning(C.load_toml(path))
         if init is None:
-            init = C.load_gain_file(C.find_config(cfg["train"]["init"], beside=path))[1]
+            init = C.load_gain_file(C.find_config(cfg["train"]["init"], beside=path), C.scenario_robot(cfg["scenario"]).n_joints)[1]
     else:
         cfg = C.validate_tuning(config)
         if init is None:
-            init = C.load_gain_file(cfg["train"]["init"])[1]
+            init = C.load_gain_file(cfg["train"]["init"], C.scenario_robot(cfg["scenario"]).n_joints)[1]
     check_trainable(cfg)
     t = cfg["train"]
     sc = make_scenario(cfg, controller=controller)
-    base = mj.make_gains(dtype=jnp.dtype(cfg["scenario"]["dtype"]), **init)
-    mj.validate_gains(base)
-    layout = _layout(t["tune"], t["per_joint"])
+    nj = sc.n_joints
+    base = mj.make_gains(dtype=jnp.dtype(cfg["scenario"]["dtype"]), n_joints=nj, **init)
+    mj.validate_gains(base, n_joints=nj)
+    layout = _layout(t["tune"], t["per_joint"], nj)
 
     def unflatten(v):
         out, i = {}, 0
@@ -108,7 +109,7 @@ def make_objective(config, init: dict | None = None, controller: Controller | No
         return loss_and_aux(theta, key, jnp.asarray(phi_end if phi is None else phi))[0]
 
     sc64 = make_scenario(cfg, dtype="float64", controller=sc.controller)  # evaluations in float64 whatever the training dtype
-    base64 = mj.make_gains(dtype=jnp.float64, **init)
+    base64 = mj.make_gains(dtype=jnp.float64, n_joints=nj, **init)
 
     def score(gains, d, plants):
         nominal = sc64.nominal
@@ -148,7 +149,7 @@ def make_objective(config, init: dict | None = None, controller: Controller | No
         return {k: getattr(g, k) for k in GAIN_KEYS}
 
     def to_theta(table):
-        g = mj.make_gains(dtype=base.kp.dtype, **{**{k: getattr(base, k) for k in GAIN_KEYS}, **table})
+        g = mj.make_gains(dtype=base.kp.dtype, n_joints=nj, **{**{k: getattr(base, k) for k in GAIN_KEYS}, **table})
         return flatten(L.to_theta(g, t["tune"], t["per_joint"]))
 
     return Objective(theta0=theta0, loss=loss, loss_and_aux=loss_and_aux, evaluate=evaluate, population=population, scores=scores,

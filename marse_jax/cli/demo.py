@@ -60,7 +60,7 @@ def main(argv=None):
         return (q_next, qd_next), (q, qr)
 
     t0 = time.perf_counter()
-    _, (qs, qrs) = jax.jit(lambda c: jax.lax.scan(body, c, jnp.arange(n)))((q_start, jnp.zeros(7)))
+    _, (qs, qrs) = jax.jit(lambda c: jax.lax.scan(body, c, jnp.arange(n)))((q_start, jnp.zeros_like(q_start)))
     qs.block_until_ready()
     wall = time.perf_counter() - t0
     e = qrs - qs

@@ -43,7 +43,7 @@ import jax  # (no device is touched before main sets the XLA flags)
 import numpy as np
 
 from marse_jax import montecarlo as MC
-from marse_jax.config import ConfigError, find_config, load_gain_file, load_toml, shipped_config, validate_tuning
+from marse_jax.config import ConfigError, find_config, load_gain_file, load_toml, scenario_robot, shipped_config, validate_tuning
 from marse_jax.controllers import get_controller, make_gains
 from marse_jax.evaluation import METRICS
 from marse_jax.montecarlo import chunk_memory
@@ -125,7 +125,7 @@ def check(args, cfg) -> None:
         bad("seeds", f"{args.seeds}", "give at least 1 draw")
     if args.chunk < 1:
         bad("chunk", f"{args.chunk}", "give at least 1 draw per device")
-    need, have = chunk_memory(args.chunk, s["duration"], s["control_rate"], s["memory_s"], s["dtype"])
+    need, have = chunk_memory(args.chunk, s["duration"], s["control_rate"], s["memory_s"], s["dtype"], scenario_robot(s).n_joints)
     if need > 0.5 * have:
         bad("duration", f"{s['duration']:g} s x {args.chunk} draws per chunk needs ~{need / 2**30:.1f} GiB, more than half of "
             f"this machine's {have / 2**30:.0f} GiB", "shorten --duration or lower --chunk")
@@ -145,8 +145,10 @@ def plot(out_dir, sc, gains, res, d, summary, seed):
     ok = ~res["diverged"].astype(bool)
     fig, ax = plt.subplots(figsize=(7, 3.5))
     if ok.any():
-        ax.boxplot([res["rmse"][ok][:, j] for j in range(7)], whis=(5, 95), showfliers=True)
-    ax.set_xticks(range(1, 8), [f"J{j + 1}" for j in range(7)])
+        nj = res["rmse"].shape[1]
+        ax.boxplot([res["rmse"][ok][:, j] for j in range(nj)], whis=(5, 95), showfliers=True)
+    nj = res["rmse"].shape[1]
+    ax.set_xticks(range(1, nj + 1), [f"J{j + 1}" for j in range(nj)])
     ax.set_ylabel("RMSE [rad]")
     ax.set_title(f"RMSE per joint over {int(ok.sum())} draws (whiskers 5-95 %), {summary['diverged']} diverged", fontsize=9)
     fig.tight_layout()
@@ -198,7 +200,7 @@ def main(argv=None):
         if not os.path.exists(find_config(args.gains)):
             raise ConfigError(f"--gains {args.gains!r} does not exist; run marse-tune first (it writes "
                               "results/tuned/default.toml), or give --gains FILE (configs/paper.toml: the paper's gains)")
-        name, table = load_gain_file(args.gains)
+        name, table = load_gain_file(args.gains, scenario_robot(cfg["scenario"]).n_joints)
         if config_controller and not args.controller and name != config_controller:
             raise ConfigError(f"--gains {args.gains!r} holds gains of {name}, --config {args.config!r} tunes "
                               f"{config_controller}; give a gain file of that controller, or --controller NAME")
@@ -211,7 +213,7 @@ def main(argv=None):
     if s["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
     sc = make_scenario(cfg, controller=get_controller(controller))  # "auto" resolved after the XLA flags (it asks JAX for the device)
-    gains = make_gains(dtype=sc.dtype, **table)
+    gains = make_gains(dtype=sc.dtype, n_joints=sc.n_joints, **table)
     backend = sc.backend if sc.backend == "mjx" else sc.backend.name
     if not args.quiet:
         print(f"marse-mc: {sc.controller.name} ({args.gains}), {args.seeds} draws x {s['duration']:g} s, {s['mode']} mode, "

@@ -34,7 +34,7 @@ import jax
 import numpy as np
 
 import marse_jax as mj
-from marse_jax.config import ConfigError, atomic_write, find_config, gain_file_text, load_gain_file, load_toml, validate_tuning
+from marse_jax.config import ConfigError, atomic_write, find_config, gain_file_text, load_gain_file, load_toml, scenario_robot, validate_tuning
 from marse_jax.controllers import GAIN_SPECS
 from marse_jax.cost import TERMS
 from marse_jax.loop import gradient_windows
@@ -88,7 +88,7 @@ def load_config(args):
             cfg.setdefault(sec, {})[key] = val
     cfg = validate_tuning(cfg)
     init = find_config(cfg["train"]["init"], beside=find_config(args.config))
-    name, table = load_gain_file(init)
+    name, table = load_gain_file(init, scenario_robot(cfg["scenario"]).n_joints)
 
 
     check_trainable(cfg)
@@ -135,7 +135,7 @@ def write_outputs(args, cfg, tuner, state, evals, timing):
 
 
 def joints_worse(evals) -> list:
-    """The joints (1-7) whose held-out RMSE is higher with the tuned gains than with the initial ones."""
+    """The joints (from 1) whose held-out RMSE is higher with the tuned gains than with the initial ones."""
     t, i = evals.get("tuned", {}), evals.get("initial", {})
     if "rmse" not in t or "rmse" not in i:
         return []
@@ -221,7 +221,7 @@ def report_markdown(cfg, hist, evals, timing, args, selection=None):
             worse = joints_worse(evals)
             better = int(np.sum(np.array(evals["tuned"]["costs"]) < np.array(evals["initial"]["costs"])))
             lines += ["", "Tuned against initial, joint by joint (RMSE ratio; above 1: worse):", "",
-                      "| joint | " + " | ".join(str(j + 1) for j in range(7)) + " |", "| --- |" + " --- |" * 7,
+                      "| joint | " + " | ".join(str(j + 1) for j in range(len(tu))) + " |", "| --- |" + " --- |" * len(tu),
                       "| tuned / initial | " + " | ".join(f"{a / b:.3g}" + (" **worse**" if a > b else "") for a, b in zip(tu, ini)) + " |", "",
                       (f"**Joints {', '.join(map(str, worse))} track worse with the tuned gains.** " if worse else
                        "Every joint tracks at least as well with the tuned gains. ")
@@ -385,10 +385,11 @@ def main(argv=None):
     if not args.no_report:
         n_eval = cfg["train"]["eval_seeds"]
         initial = tuner.objective.gains(tuner.theta0)
-        cands = {"tuned": gains, "initial": initial, "paper": mj.paper_gains()._asdict()}
+        nj = tuner.objective.scenario.n_joints
+        cands = {"tuned": gains, "initial": initial, "paper": mj.paper_gains(n_joints=nj)._asdict()}
         evaluate = make_evaluator(tuner.objective, n_eval)
         for name, g in cands.items():
-            evals[name] = r = evaluate(mj.make_gains(**{k: np.asarray(v, np.float64) for k, v in g.items()}))
+            evals[name] = r = evaluate(mj.make_gains(n_joints=nj, **{k: np.asarray(v, np.float64) for k, v in g.items()}))
             print(f"held-out {name:8s}: diverged {r['diverged']}/{r['n']}"
                   + (f", mean cost {r['cost_mean']:.4g}, RMSE {np.array2string(np.array(r['rmse']), precision=4)}" if "rmse" in r else ""), flush=True)
     wall = time.perf_counter() - t_start

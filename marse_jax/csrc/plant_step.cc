@@ -19,9 +19,9 @@
 // each acceleration's cotangent by the implicit-function form (lam = M^-1 qdd_bar, tau_bar = lam,
 // (q, qd)_bar = -(dID/d(q, qd))^T lam - F'(qd) lam) with rnea_grad, the recursion's adjoint.
 //
-// Parameter layout per arm (kParams = 19 n + 3 values: 136 for n = 7), packed by marse_jax.ffi_plant.pack_params:
-//   for each link i = 0..n-1 (19 values): alpha, a, d, theta_offset, mass, com[3], inertia[9]
-//   (row-major, about the COM, in link frame), friction_viscous, friction_coulomb; then gravity[3].
+// Parameter layout per arm (kParams = 20 n + 3 values: 143 for n = 7), packed by marse_jax.ffi_plant.pack_params:
+//   for each link i = 0..n-1 (20 values): alpha, a, d, theta_offset, mass, com[3], inertia[9]
+//   (row-major, about the COM, in link frame), friction_viscous, friction_coulomb, armature; then gravity[3].
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -36,7 +36,7 @@ namespace {
 #define MARSE_N 7  // the joint count, compiled in (marse_jax.ffi_plant builds one library per n)
 #endif
 constexpr int kN = MARSE_N;
-constexpr int kPerLink = 19;
+constexpr int kPerLink = 20;
 constexpr int kParams = kN * kPerLink + 3;
 
 template <typename T>
@@ -68,7 +68,7 @@ inline void mtv(const T* R, const T* v, T* o) {  // R^T v
 // What stays fixed over a step: the parameters unpacked, cos / sin of the twists.
 template <typename T>
 struct Arm {
-  T ca[kN], sa[kN], off[kN], p[kN][3], c[kN][3], I[kN][9], m[kN], fv[kN], fc[kN], g[3];
+  T ca[kN], sa[kN], off[kN], p[kN][3], c[kN][3], I[kN][9], m[kN], fv[kN], fc[kN], arm[kN], g[3];
 };
 
 // dynamics.twist: cos / sin of a twist within 8 eps of an integer is that integer (cos(pi/2) = 0)
@@ -87,7 +87,7 @@ void arm_of(const T* P, Arm<T>& A) {
     A.m[i] = l[4];
     for (int k = 0; k < 3; ++k) A.c[i][k] = l[5 + k];
     for (int k = 0; k < 9; ++k) A.I[i][k] = l[8 + k];
-    A.fv[i] = l[17], A.fc[i] = l[18];
+    A.fv[i] = l[17], A.fc[i] = l[18], A.arm[i] = l[19];
   }
   for (int k = 0; k < 3; ++k) A.g[k] = P[kN * kPerLink + k];
 }
@@ -238,6 +238,7 @@ void acceleration(const Arm<T>& A, const T* q, const T* qd, const T* tau_net, T 
   T b[kN], rhs[kN];
   bias(L, qd, A.g, b);
   mass_matrix(L, C);
+  for (int i = 0; i < kN; ++i) C[i][i] += A.arm[i];  // the rotors' armature (0: the same M)
   for (int i = 0; i < kN; ++i) rhs[i] = tau_net[i] - (A.fv[i] * qd[i] + A.fc[i] * sign_of(qd[i], smooth)) - b[i];
   for (int j = 0; j < kN; ++j) {  // Cholesky M = C C^T in place (lower triangle)
     T s = C[j][j];
@@ -506,6 +507,7 @@ void inverse_dynamics(const T* P, const T* q, const T* qd, const T* qdd, T* tau)
   Link<T> L[kN];
   links_of(A, q, L);
   bias(L, qd, A.g, tau, qdd);
+  for (int i = 0; i < kN; ++i) tau[i] += A.arm[i] * qdd[i];
 }
 
 template <typename T>
@@ -515,6 +517,7 @@ void inverse_dynamics_vjp(const T* P, const T* q, const T* qd, const T* qdd, con
   Link<T> L[kN];
   links_of(A, q, L);
   rnea_grad(L, qd, qdd, A.g, lam, qb, qdb, qddb);
+  for (int i = 0; i < kN; ++i) qddb[i] += A.arm[i] * lam[i];
 }
 
 // The leading dimensions of the results are the batch; an operand has each of them or 1 there

@@ -12,6 +12,7 @@ import numpy as np
 
 from marse_jax import evaluation as E
 from marse_jax import montecarlo as MC
+from marse_jax import config as C
 from marse_jax.config import ConfigError, apply_overrides, find_config, load_gain_file, load_toml, validate_tuning
 from marse_jax.controllers import CONTROLLERS, GAIN_SPECS, get_controller, make_gains
 from marse_jax.scenario import make_scenario
@@ -88,6 +89,7 @@ def load_study(path: str, settings=()) -> dict:
     if not isinstance(init, dict):
         _fail("init", f"expected a table, got {init!r}", "write [init] with one gain file per controller")
     configs, tables, starts = {}, {}, {}
+    n_joints = C.scenario_robot(validate_tuning(raw)["scenario"]).n_joints
     for name in names:
         given = init.get(name)
         files = given if isinstance(given, list) else [given]
@@ -100,7 +102,7 @@ def load_study(path: str, settings=()) -> dict:
             file = find_config(f, beside=find_config(path))
             if not os.path.exists(file):
                 _fail(f"init.{name}", f"{f!r} does not exist", "give an existing gain file")
-            ctrl, table = load_gain_file(file)
+            ctrl, table = load_gain_file(file, n_joints)
             if ctrl != name:
                 _fail(f"init.{name}", f"{f} holds gains of {ctrl}", f"give a gain file of {name}")
             for k in CONTROLLERS[name].uses:
@@ -122,7 +124,8 @@ def load_study(path: str, settings=()) -> dict:
         sets[name] = _check_stress(name, table, any_cfg)
     for name, cfg in sets.items():  # marse-mc's memory preflight, per evaluation set
         sc = cfg["scenario"]
-        need, have = MC.chunk_memory(st["chunk"], sc["duration"], sc["control_rate"], sc["memory_s"], sc["dtype"])
+        need, have = MC.chunk_memory(st["chunk"], sc["duration"], sc["control_rate"], sc["memory_s"], sc["dtype"],
+                                    C.scenario_robot(sc).n_joints)
         if need > 0.5 * have:
             _fail("study.chunk", f"{st['chunk']} draws per chunk of the set {name!r} need ~{need / 2**30:.1f} GiB, more than half of "
                   f"this machine's {have / 2**30:.0f} GiB", "lower study.chunk or the set's control_rate")
@@ -213,7 +216,7 @@ def evaluate(study, tuned, sizes, say):
             for seed in candidates(st):
                 if seed == "initial" and set_name != "nominal" and tuned[name]["best_seed"] != "initial":
                     continue
-                res, _, _ = MC.run(sc, make_gains(dtype=sc.dtype, **runs[seed]["gains"]), n, st["seed"], st["chunk"], progress=False, fn=fn)
+                res, _, _ = MC.run(sc, make_gains(dtype=sc.dtype, n_joints=sc.n_joints, **runs[seed]["gains"]), n, st["seed"], st["chunk"], progress=False, fn=fn)
                 per_seed[seed] = (row(res), res)
             out[set_name][name] = per_seed
             b = per_seed[tuned[name]["best_seed"]][0]

@@ -83,7 +83,7 @@ def readme(summary: dict) -> str:
         + (f", {max(v for k, v in su['draws'].items() if k != 'nominal')} of each stress set" if len(su["draws"]) > 1 else "")
         + f"; marse-mc's rollouts, exact sign, seed {st['seed']}); the initial gains on the scenario's draws (and where selected). "
         "The tables give the selected gains; *spread* is the range of the mean RMSE over the tuning seeds, and a difference "
-        "smaller than the larger spread of two laws is called a tie. RMSE: per draw, the mean over the 7 joints; peak torque: "
+        "smaller than the larger spread of two laws is called a tie. RMSE: per draw, the mean over the joints; peak torque: "
         "the largest over joints; RMS torque: over joints and time; chattering: total variation of u per second, summed over joints.",
         "",
         f"Run time: {summary['timing']['total_s'] / 60:.0f} min on {su['device']} (tuning {summary['timing']['tuning_s'] / 60:.0f} min, "
@@ -161,14 +161,16 @@ def plots(out_dir, study, tuned, results, summary):
         ok = ~res["diverged"].astype(bool)
         if not ok.any():
             continue
-        pos = np.arange(7) + (i - (len(names) - 1) / 2) * w
-        bp = ax.boxplot([res["rmse"][ok][:, j] for j in range(7)], positions=pos, widths=w * 0.9, whis=(5, 95), showfliers=False,
+        nj = res["rmse"].shape[1]
+        pos = np.arange(nj) + (i - (len(names) - 1) / 2) * w
+        bp = ax.boxplot([res["rmse"][ok][:, j] for j in range(nj)], positions=pos, widths=w * 0.9, whis=(5, 95), showfliers=False,
                         patch_artist=True)
         for patch in bp["boxes"]:
             patch.set_facecolor(colors[n])
         ax.plot([], [], "s", color=colors[n], label=n)
     ax.set_yscale("log")
-    ax.set_xticks(range(7), [f"J{j + 1}" for j in range(7)])
+    nj = nominal[names[0]][best[names[0]]][1]["rmse"].shape[1]
+    ax.set_xticks(range(nj), [f"J{j + 1}" for j in range(nj)])
     ax.set_ylabel("RMSE [rad]")
     ax.set_title(f"Per-joint RMSE, nominal set ({summary['setup']['test_draws']} draws, best seeds; whiskers 5-95 %)", fontsize=9)
     ax.legend(fontsize=7, ncol=len(names))
@@ -200,7 +202,7 @@ def plots(out_dir, study, tuned, results, summary):
         score = np.where(res["diverged"].astype(bool), np.inf, res["rmse"].mean(1))
         worst = int(np.argmax(score))
         sc = make_scenario(eval_sets(study)["nominal"], controller=get_controller(n))
-        d, tr = MC.trajectories(sc, make_gains(dtype=sc.dtype, **tuned[n]["runs"][best[n]]["gains"]), study["study"]["seed"], [worst])
+        d, tr = MC.trajectories(sc, make_gains(dtype=sc.dtype, n_joints=sc.n_joints, **tuned[n]["runs"][best[n]]["gains"]), study["study"]["seed"], [worst])
         e = np.asarray(tr.e[0])
         j = int(np.argmax(np.sqrt((e ** 2).mean(0))))
         t = np.asarray(tr.t[0])
