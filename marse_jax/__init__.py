@@ -1,7 +1,7 @@
-"""marse-jax: differentiable simulation and gain tuning of the ETS-MARSE exoskeleton.
+"""marse-jax: differentiable simulation and gain tuning of the ETS-MARSE exoskeleton (and any serial arm).
 
 Public names are re-exported here; the modules hold one topic each:
-``params`` (the arm's parameter pytree), ``draws`` (plant draws as an affine family of a few scalars), ``dynamics`` (kinematics, M, C, G), ``plant``
+``params`` (the arm's parameter pytree), ``robots`` (robot files and MJCF chains), ``draws`` (plant draws as an affine family of a few scalars), ``dynamics`` (kinematics, M, C, G), ``plant``
 (non-idealities and the integration step), ``mjcf`` (the MuJoCo model of the same arm),
 ``fractional`` (Grunwald-Letnikov operators), ``controllers`` (FPID, NFSMC, NCFPIDSMC and
 baselines), ``references``, ``loop`` (the closed loop, two modes), ``backends`` (the plant's
@@ -46,3 +46,5 @@ from .loop import LoopConfig as LoopConfig
 from .loop import Trajectory as Trajectory
 from .loop import rollout as rollout
 from . import draws as draws
+from . import robots as robots
+from .params import n_joints as n_joints

@@ -120,9 +120,17 @@ def validate_tuning(cfg: dict) -> dict:
         _fail("scenario.controller", f"unknown controller {s['controller']!r}", f"use one of {list(CONTROLLERS)}")
     robot = scenario_robot(s)
     n = robot.n_joints
-    if s["reference"] != "sine" and s["reference"] not in robot.motions:
+    if isinstance(s["reference"], dict):  # the scenario's own waypoints
+        from marse_jax import robots
+
+        try:
+            robots.motion_of(s["reference"], robot, "scenario.reference")
+        except robots.RobotError as exc:
+            raise ConfigError(str(exc)) from None
+    elif s["reference"] != "sine" and s["reference"] not in robot.motions:
         _fail("scenario.reference", f"unknown reference {s['reference']!r}: not 'sine' and not a motion of the robot file "
-              f"{robot.source}", f"use 'sine' or one of the robot's motions {sorted(robot.motions)} (its [motions.NAME] tables)")
+              f"{robot.source}", f"use 'sine', one of the robot's motions {sorted(robot.motions)} (its [motions.NAME] tables), "
+              "or a table {times = [...], points_deg = [[...], ...]} of waypoints")
     if s["mode"] not in ("sampled", "continuous"):
         _fail("scenario.mode", f"unknown mode {s['mode']!r}", "use 'sampled' or 'continuous'")
     names = ("auto",) + backends.NAMES  # (mjx: a model per plant draw, evaluation only; marse-tune refuses it)
@@ -308,6 +316,8 @@ def toml_value(v):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, (list, tuple, np.ndarray)):
         return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):  # an inline table (a scenario's own waypoints)
+        return "{" + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {v!r} as TOML")
 
 

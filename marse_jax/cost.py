@@ -1,7 +1,7 @@
 """The cost of a rollout: what the tuner minimises and every evaluation reports.
 
 Per rollout (time averages over the run T):
-    cost = w_tr (1/7) sum_j mean_t e_j^2 / s_j^2          tracking: each joint's ISE in units of its scale s_j
+    cost = w_tr (1/n) sum_j mean_t e_j^2 / s_j^2          tracking (n joints): each joint's ISE in units of its scale s_j
            + w_tv sum_j TV(u_j) / T                       chattering: total variation of the torque per second
            + w_u mean_t sum_j u_j^2                       effort (off by default: mostly the torque that holds the arm)
            + w_ws mean_t sum_j (max(0, q_j - q_max,j)^2 + max(0, q_min,j - q_j)^2)   workspace (Table 1)
@@ -27,7 +27,7 @@ class Cost(NamedTuple):
     """The weights of the cost (module docstring): the ``[loss]`` table."""
 
     weights: tuple = (1.0, 0.0, 1e-4, 100.0)  # (tracking, effort, chattering, workspace)
-    tracking_scale: tuple = (0.0023, 0.082, 0.0046, 0.034, 0.0069, 0.0068, 0.0062)  # (7,) rad: the RMSE per joint that counts 1
+    tracking_scale: tuple = (0.0023, 0.082, 0.0046, 0.034, 0.0069, 0.0068, 0.0062)  # (n,) rad: the RMSE per joint that counts 1 (the ETS-MARSE default)
     risk_fraction: float = 0.0
     switching_chattering: bool = False  # training: add the chattering of the exact sign the boundary layer hides (tuning.loss)
 

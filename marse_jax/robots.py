@@ -125,6 +125,8 @@ def load(name_or_path: str) -> Robot:
 
 
 def _fail(where, key, msg, fix):
+    if where == "config":  # a scenario's own motion: the config key
+        raise RobotError(f"config key '{key}': {msg}; {fix}")
     raise RobotError(f"robot file {where!r}, key '{key}': {msg}; {fix}")
 
 
@@ -286,28 +288,36 @@ def _person(where, table, n) -> Person | None:
     return Person(tuple(out), float(radius), str(table.get("source", "")))
 
 
+def motion_of(table: dict, robot: Robot, key: str):
+    """(times, points in rad) of a waypoint table {times, points_deg} for ``robot`` (a scenario's
+    own motion), checked as a robot file's motions are; RobotError naming ``key``."""
+    p = robot.params
+    return _motion("config", key, table, robot.n_joints, np.asarray(p.q_min), np.asarray(p.q_max))
+
+
 def _motions(where, table, n, q_min, q_max) -> dict:
     if not isinstance(table, dict):
         _fail(where, "motions", "not a table", "write [motions.NAME] tables")
-    out = {}
-    for name, m in table.items():
-        key = f"motions.{name}"
-        if not isinstance(m, dict) or set(m) != {"times", "points_deg"}:
-            _fail(where, key, f"has keys {sorted(m) if isinstance(m, dict) else m!r}", "give times (s) and points_deg (one row of n angles per time)")
-        T = np.asarray(m["times"], np.float64)
-        P = np.asarray(m["points_deg"], np.float64)
-        if T.ndim != 1 or T.size < 2 or not (np.diff(T) > 0).all():
-            _fail(where, f"{key}.times", f"{m['times']!r}", "give at least two strictly increasing times")
-        if P.shape != (T.size, n):
-            _fail(where, f"{key}.points_deg", f"has shape {P.shape}", f"give {T.size} rows (one per time) of {n} angles")
-        rad = np.radians(P)
-        out_of = np.argwhere((rad < q_min - 1e-12) | (rad > q_max + 1e-12))
-        if out_of.size:
-            k, j = out_of[0]
-            _fail(where, f"{key}.points_deg[{k}][{j}]", f"{P[k, j]} deg is outside joint {j + 1}'s range",
-                  "keep every waypoint inside [q_min, q_max]")
-        out[name] = (T, rad)
-    return out
+    return {name: _motion(where, f"motions.{name}", m, n, q_min, q_max) for name, m in table.items()}
+
+
+def _motion(where, key, m, n, q_min, q_max):
+    """(times, points in rad) of one waypoint table, checked (RobotError naming ``key``)."""
+    if not isinstance(m, dict) or set(m) != {"times", "points_deg"}:
+        _fail(where, key, f"has keys {sorted(m) if isinstance(m, dict) else m!r}", "give times (s) and points_deg (one row of n angles per time)")
+    T = np.asarray(m["times"], np.float64)
+    P = np.asarray(m["points_deg"], np.float64)
+    if T.ndim != 1 or T.size < 2 or not (np.diff(T) > 0).all():
+        _fail(where, f"{key}.times", f"{m['times']!r}", "give at least two strictly increasing times")
+    if P.shape != (T.size, n):
+        _fail(where, f"{key}.points_deg", f"has shape {P.shape}", f"give {T.size} rows (one per time) of {n} angles")
+    rad = np.radians(P)
+    out_of = np.argwhere((rad < q_min - 1e-12) | (rad > q_max + 1e-12))
+    if out_of.size:
+        k, j = out_of[0]
+        _fail(where, f"{key}.points_deg[{k}][{j}]", f"{P[k, j]} deg is outside joint {j + 1}'s range",
+              "keep every waypoint inside [q_min, q_max]")
+    return T, rad
 
 
 # ---- MJCF ----------------------------------------------------------------------------------------

@@ -90,8 +90,11 @@ def robot_of(robot: robots.Robot, mode: str, dtype) -> ArmParams:
 
 
 def reference_of(robot: robots.Robot, name: str):
-    """``scenario.reference``: "sine" (the paper's sin t on every joint) or a motion of the robot's
-    file (minimum-jerk waypoints: the ETS-MARSE's "hand_to_mouth")."""
+    """``scenario.reference``: "sine" (the paper's sin t on every joint), a motion of the robot's
+    file (minimum-jerk waypoints: the ETS-MARSE's "hand_to_mouth"), or the scenario's own waypoints
+    (a table {times, points_deg})."""
+    if isinstance(name, dict):
+        return RF.waypoints(*robots.motion_of(name, robot, "scenario.reference"))
     if name == "sine":
         return RF.sine(n_joints=robot.n_joints)
     times, points = robot.motions[name]

@@ -356,3 +356,108 @@ def test_config_checks_lengths_against_the_robot():
         C.validate_tuning({"scenario": {"robot": "puma560"}, "loss": {"tracking_scale": 0.01}})
     with pytest.raises(C.ConfigError, match="gains.kp.*7 values.*list of 6"):
         C.validate_gains_table({"kp": [1.0] * 7}, n_joints=6)
+
+
+# ---- the pipeline on the Puma ------------------------------------------------------------------
+
+
+def _env():
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1"
+    return dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = {"scenario.duration": "0.5", "train.steps": "3", "train.seeds": "2", "train.eval_seeds": "2", "train.validation_draws": "2",
+        "train.validate_every": "2"}
+
+
+def _tiny_puma_config(tmp_path):
+    """configs/puma560.toml with a tiny budget (its own keys otherwise)."""
+    doc = tomllib.load(open(os.path.join(ROOT, "configs", "puma560.toml"), "rb"))
+    doc["train"]["init"] = os.path.join(ROOT, "configs", "tune_init_puma560.toml")
+    for key, v in TINY.items():
+        sec, _, k = key.partition(".")
+        doc[sec][k] = tomllib.loads(f"v = {v}")["v"]
+    text = "\n".join(f"[{sec}]\n" + "\n".join(f"{k} = {C.toml_value(v)}" for k, v in table.items()) for sec, table in doc.items())
+    path = tmp_path / "puma.toml"
+    path.write_text(text + "\n")
+    return path, doc
+
+
+def test_the_pipeline_runs_on_the_puma(tmp_path):
+    """marse-tune on configs/puma560.toml (a tiny budget), then marse-mc --config on its gains: the
+    gain file has 6 values per gain, and each Monte-Carlo draw's scores are, from first principles,
+    those of that draw: the Puma built from its file by hand (tomllib, the standard-DH conversion
+    written out here), the draw's friction scale, the file's reach motion, the loop rolled out here,
+    the cost's definition in NumPy."""
+    from marse_jax.cli import mc
+
+    cfg_path, doc = _tiny_puma_config(tmp_path)
+    out = tmp_path / "tuned.toml"
+    r = subprocess.run([sys.executable, "-m", "marse_jax.cli.tune", "--config", str(cfg_path), "--out", str(out)],
+                       capture_output=True, text=True, timeout=600, env=_env(), cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    name, table = C.load_gain_file(str(out))
+    assert name == "NCFPIDSMC"
+    assert all(np.shape(table[k]) in ((), (6,)) for k in table) and any(np.shape(v) == (6,) for v in table.values()), table
+    report = open(str(out).replace(".toml", ".report.md")).read()
+    assert "| joint | 1 | 2 | 3 | 4 | 5 | 6 |" in report
+
+    mc_out = tmp_path / "mc"
+    mc.main(["--config", str(cfg_path), "--gains", str(out), "--seeds", "3", "--out", str(mc_out), "--no-plots", "--quiet"])
+    d = np.load(mc_out / "draws.npz")
+    assert d["rmse"].shape == (3, 6) and not d["diverged"].any()
+
+    # the Puma by hand: standard DH -> modified (frame i's data through TransX(a_i) RotX(alpha_i))
+    pf = tomllib.load(open(robots.robot_path("puma560"), "rb"))
+    J, Lk = pf["joints"], pf["links"]
+    al, a = np.array(J["alpha"]), np.array(J["a"])
+    com, inertia = [], []
+    for i in range(6):
+        Rx = np.array([[1, 0, 0], [0, math.cos(al[i]), -math.sin(al[i])], [0, math.sin(al[i]), math.cos(al[i])]])
+        x, y, z, xy, xz, yz = Lk["inertia"][i]
+        com.append(np.array([a[i], 0, 0]) + Rx @ np.array(Lk["com"][i]))
+        inertia.append(Rx @ np.array([[x, xy, xz], [xy, y, yz], [xz, yz, z]]) @ Rx.T)
+    six = lambda v: np.broadcast_to(np.asarray(v, float), (6,))
+    robot = mj.ArmParams(alpha=jnp.asarray(np.r_[0.0, al[:-1]]), a=jnp.asarray(np.r_[0.0, a[:-1]]), d=jnp.asarray(J["d"]),
+                         theta_offset=jnp.asarray(J["theta_offset"]), mass=jnp.asarray(Lk["mass"]), com=jnp.asarray(np.array(com)),
+                         inertia=jnp.asarray(np.array(inertia)), gravity=jnp.asarray(pf["gravity"]),
+                         friction_viscous=jnp.asarray(J["friction_viscous"]), friction_coulomb=jnp.asarray(J["friction_coulomb"]),
+                         backlash=jnp.asarray(six(J["backlash"])), torque_limit=jnp.asarray(six(J["torque_limit"])),
+                         q_min=jnp.asarray(J["q_min"]), q_max=jnp.asarray(J["q_max"]), armature=jnp.asarray(J["armature"]))
+    motion = pf["motions"]["reach"]
+    ref = RF.waypoints(motion["times"], np.radians(motion["points_deg"]))
+    s = doc["scenario"]
+    loop = mj.LoopConfig(mode="sampled", h=1e-3, substeps=1, disturbance_sigma=s["disturbance_sigma"], integrator="euler", unroll=4)
+    g = mj.make_gains(n_joints=6, **table)
+    T = s["duration"]
+
+    def one(f, key):
+        plant_ = mj.scale_params(robot, 1.0, f)
+        return mj.rollout(plant_, robot, mj.get_controller("NCFPIDSMC"), g, ref, T, key, cfg=loop,
+                          options=mj.ControlOptions(memory_s=0.25, gl_block=64), q0=ref(jnp.asarray(0.0))[0], backend="native")
+
+    tr = jax.jit(jax.vmap(one))(jnp.asarray(d["draw_friction_scale"]), jnp.asarray(d["draw_key"]))
+    np.testing.assert_allclose(d["rmse"], jax.vmap(mj.compute_metrics)(tr)["rmse"], rtol=1e-7)
+    e, u, q = (np.asarray(x) for x in (tr.e, tr.u, tr.q))
+    w = doc["loss"]
+    tracking = w.get("tracking_weight", 1.0) * np.mean(np.mean(e**2, axis=1) / w["tracking_scale"] ** 2, axis=1)
+    chatter = w["chattering_weight"] * np.abs(np.diff(u, axis=1)).sum(axis=(1, 2)) / T
+    over = np.maximum(q - np.asarray(J["q_max"]), 0) ** 2 + np.maximum(np.asarray(J["q_min"]) - q, 0) ** 2
+    np.testing.assert_allclose(d["cost"], tracking + chatter + w["workspace_weight"] * over.sum(axis=2).mean(axis=1), rtol=1e-7)
+
+
+def test_a_scenario_may_give_its_own_waypoints():
+    """scenario.reference as a table of waypoints: the scenario's reference is those minimum-jerk
+    segments (checked against the closed form at mid-segment); a waypoint outside a joint's range is
+    refused naming the config key."""
+    from marse_jax import scenario as S
+
+    table = {"times": [0.0, 2.0], "points_deg": [[0.0, 10.0], [30.0, 50.0]]}
+    sc = S.make_scenario(C.validate_tuning({"scenario": {"robot": "planar2", "reference": table}, "loss": {"tracking_scale": 0.01}}))
+    r, rd, _ = sc.reference(1.0)  # s = 1/2: the min-jerk profile is 1/2, its rate 15/8 / T
+    np.testing.assert_allclose(r, np.radians([15.0, 30.0]), rtol=1e-12)
+    np.testing.assert_allclose(rd, np.radians([30.0, 40.0]) * 15 / 8 / 2.0, rtol=1e-12)
+    bad = {"times": [0.0, 2.0], "points_deg": [[0.0, 10.0], [30.0, 170.0]]}
+    with pytest.raises(C.ConfigError, match=r"scenario.reference.points_deg\[1\]\[1\].*joint 2"):
+        C.validate_tuning({"scenario": {"robot": "planar2", "reference": bad}, "loss": {"tracking_scale": 0.01}})

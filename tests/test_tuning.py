@@ -264,10 +264,35 @@ def test_a_step_with_nan_or_divergence_is_rejected_not_applied():
         thetas.append(np.asarray(state["theta"]))
     acc = [r["accepted"] for r in state["history"]]
     assert acc == [True, True, False, True, False, True]
-    np.testing.assert_array_equal(thetas[2], thetas[1])  # rejected: unchanged
-    np.testing.assert_array_equal(thetas[4], thetas[3])
+    # rejected at the iterate after step 1: back to the last iterate whose rollouts were fine (after step 0)
+    np.testing.assert_array_equal(thetas[2], thetas[0])
+    np.testing.assert_array_equal(thetas[4], thetas[0])
+    assert not np.array_equal(thetas[3], thetas[0])
     assert np.all(np.isfinite(thetas[5]))
     assert state["lr_scale"] == 0.25
+
+
+def test_a_diverging_region_is_left_not_stayed_in():
+    """The toy's rollouts diverge where log kp > 1.2 (kp > 3.3; the optimum kp = 10 lies inside):
+    the tuner steps in, is rejected, goes back to the last iterate that did not diverge, and goes on
+    with accepted steps from there at a smaller step. Its iterate at the end does not diverge
+    (staying on the rejected iterate rejects every later step and ends inside the region)."""
+    base = mj.make_gains(**TOY_INIT)
+    good = _lqr_toy(base)
+    LIMIT = 1.2
+
+    def walled(theta, key, phi):
+        (v, aux), g = good(theta, key, phi)
+        return (v, (aux[0], jnp.where(theta["kp"] > LIMIT, 1, 0))), g
+
+    tuner = _toy_tuner(steps=40, vg=walled)
+    state = _run(tuner, tuner.init_state(), 40)
+    acc = [r["accepted"] for r in state["history"]]
+    first = acc.index(False)
+    assert sum(acc[first:]) >= 5, acc  # steps are accepted again after the first rejection
+    anchor = float(state["anchor"][0][0])  # the last iterate whose rollouts did not diverge
+    assert 1.0 < anchor <= LIMIT, anchor  # close to the wall, not back at the start (log 2 = 0.69)
+    assert float(state["theta"][0]) < LIMIT + 1e-3, state["theta"]  # the halved steps end at the wall
 
 
 def test_resumed_run_equals_uninterrupted_run(tmp_path):

@@ -32,7 +32,9 @@ class Tuner:
     Minimises ``objective`` (tuning/objective.py: ``theta0``, ``loss_and_aux(theta, key, phi) ->
     (loss, (costs, n_diverged))``, ``evaluate(theta, key, n)``, ``gains``) by Adam on fresh training
     draws every step; a toy objective (the tests' closed-form plant) runs through the same optimiser,
-    schedule, annealing, step rejection and selection.
+    schedule, annealing, step rejection and selection. A step whose training rollouts diverge is
+    rejected: the iterate goes back to the last one whose rollouts did not (the anchor), at half the
+    learning rate -- staying on the diverging iterate would reject every later step too.
 
     The schedule follows the run's progress p in [0, 1]: the step's share of ``train.steps`` or,
     with ``train.time_budget_s``, the share of the budget spent (compile included), whichever is
@@ -138,7 +140,11 @@ class Tuner:
         lr, phi = self.schedule(p)
         rec = {"step": k, "loss": float(loss), "grad_norm": float(gnorm), "diverged": int(ndiv), "accepted": ok,
                "phi": phi, "learning_rate": lr * state["lr_scale"], "progress": p}
-        state = {**state, "theta": theta, "opt": opt} if ok else {**state, "lr_scale": state["lr_scale"] * 0.5}
+        if ok:  # the rollouts at state's theta were fine: it becomes the anchor, the update the iterate
+            state = {**state, "theta": theta, "opt": opt, "anchor": (state["theta"], state["opt"])}
+        else:  # the iterate diverges: back to the last one whose rollouts did not, at half the step
+            back_theta, back_opt = state.get("anchor") or (state["theta"], state["opt"])
+            state = {**state, "theta": back_theta, "opt": back_opt, "lr_scale": state["lr_scale"] * 0.5}
         state["history"] = state["history"] + [rec]
         state["step"] = k + 1
         return state, rec
@@ -208,7 +214,8 @@ class Tuner:
 
 def save_checkpoint(path, tuner, state, fingerprint):
     best = state["best"]
-    leaves = jax.tree.leaves((state["theta"], state["opt"], state["theta"] if best is None else best["theta"]))
+    anchor = state.get("anchor") or (state["theta"], state["opt"])
+    leaves = jax.tree.leaves((state["theta"], state["opt"], state["theta"] if best is None else best["theta"], *anchor))
     buf = io.BytesIO()
     np.savez(buf, *[np.asarray(x) for x in leaves],
              meta=np.array(json.dumps({"step": state["step"], "lr_scale": state["lr_scale"], "history": state["history"],
@@ -222,7 +229,7 @@ def load_checkpoint(path, tuner, fingerprint):
     if not os.path.exists(path):
         raise ConfigError(f"--resume: no checkpoint {path!r}; run without --resume first")
     template = tuner.init_state()
-    treedef = jax.tree.structure((template["theta"], template["opt"], template["theta"]))
+    treedef = jax.tree.structure((template["theta"], template["opt"], template["theta"], template["theta"], template["opt"]))
     try:
         z = np.load(path, allow_pickle=False)
         meta = json.loads(str(z["meta"]))
@@ -232,7 +239,7 @@ def load_checkpoint(path, tuner, fingerprint):
                           "remove it and run without --resume") from None
     if meta.get("fingerprint") != fingerprint:
         raise ConfigError(f"--resume: {path} was written for another config or other initial gains; remove it or run without --resume")
-    theta, opt, best_theta = jax.tree.unflatten(treedef, leaves)
+    theta, opt, best_theta, anchor_theta, anchor_opt = jax.tree.unflatten(treedef, leaves)
     best = None if meta["best"] is None else {**meta["best"], "theta": best_theta}
     return {"theta": theta, "opt": opt, "step": meta["step"], "lr_scale": meta["lr_scale"], "history": meta["history"],
-            "elapsed_s": meta["elapsed_s"], "validations": meta["validations"], "best": best}
+            "elapsed_s": meta["elapsed_s"], "validations": meta["validations"], "best": best, "anchor": (anchor_theta, anchor_opt)}

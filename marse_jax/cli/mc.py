@@ -57,7 +57,7 @@ SCENARIO_FLAGS = (("duration", float, None), ("mode", str, None), ("backend", st
                   ("gl_block", int, None), ("unroll", int, None), ("body_mass", float, 2), ("friction_scale", float, 2),
                   ("disturbance_sigma", float, 2), ("model_error", float, None), ("nominal_body_mass", float, None),
                   ("dtype", str, None))
-HELP = {"duration": "s per rollout", "mode": "sampled or continuous", "reference": "hand_to_mouth or sine",
+HELP = {"duration": "s per rollout", "mode": "sampled or continuous", "reference": "sine, or a motion of the robot file (hand_to_mouth for the ETS-MARSE)",
         "backend": "plant dynamics: native (our jnp code), mjx (MuJoCo MJX), ffi (our model in C++, CPU, sampled mode), "
                    "pallas (our model as single Pallas kernels, GPU, sampled mode)",
         "control_rate": "Hz", "substeps": "plant steps per control period", "integrator": "rk4 or euler: the sampled mode's plant step",
