@@ -295,6 +295,15 @@ def _armature(params: ArmParams):
     return [0.0 if v[i] == 0 else a[i] for i in range(n)]
 
 
+def _rotor(a, qdd):
+    """The rotor's torque a qdd; a traced armature that is zero gives exactly 0 (not 0 * inf = nan
+    when a diverging rollout's acceleration overflows: the ETS-MARSE's rollouts flag divergence as
+    they did before the field)."""
+    if _is0(a):
+        return 0.0
+    return jnp.where(a == 0, jnp.zeros_like(qdd), a * qdd)
+
+
 def _with_armature(M, arm):
     """M (nested lists) + diag(armature), eq 2's M of an arm with geared motors."""
     return [[_sum([x, arm[i]]) if i == j else x for j, x in enumerate(row)] for i, row in enumerate(M)]
@@ -314,7 +323,7 @@ def _inverse_dynamics(params: ArmParams, q, qd, qdd):
     n = n_joints(params)
     qdd_ = _split(qdd, n, "qdd")
     tau = _newton_euler(_links(params, q), _split(qd, n), qdd_, _g(params))
-    return jnp.stack([_sum([t, _mul(a, x)]) for t, a, x in zip(tau, _armature(params), qdd_)])
+    return jnp.stack([_sum([t, _rotor(a, x)]) for t, a, x in zip(tau, _armature(params), qdd_)])
 
 
 @jax.custom_vjp

@@ -461,3 +461,23 @@ def test_a_scenario_may_give_its_own_waypoints():
     bad = {"times": [0.0, 2.0], "points_deg": [[0.0, 10.0], [30.0, 170.0]]}
     with pytest.raises(C.ConfigError, match=r"scenario.reference.points_deg\[1\]\[1\].*joint 2"):
         C.validate_tuning({"scenario": {"robot": "planar2", "reference": bad}, "loss": {"tracking_scale": 0.01}})
+
+
+@pytest.mark.parametrize("name", ["planar2", "puma560"])
+def test_mjx_steps_the_exported_arm_as_the_native_plant_does(name):
+    """MJX on the exported MJCF (armature included) against the native plant: M, C qd + G of
+    mjx.forward, and one Euler step (MuJoCo's Euler is semi-implicit, as the native one)."""
+    from marse_jax import mjx_plant
+
+    robot = robots.load(name)
+    n = robot.n_joints
+    P = mj.ideal(robot.arm())._replace(friction_viscous=jnp.zeros(n), friction_coulomb=jnp.zeros(n))
+    model = mjx_plant.mjx_model(P, timestep=1e-3, integrator="euler")
+    q, v, t = (jnp.asarray(x[0]) for x in _states(n, 1, seed=7))
+    M, b = jax.jit(mjx_plant.terms)(model, q, v)
+    np.testing.assert_allclose(M, D.mass_matrix(P, q), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b, D.bias_forces(P, q, v), rtol=0, atol=1e-10)
+    q1, v1 = jax.jit(mjx_plant.step)(model, q, v, t)
+    q2, v2 = plant.step(P, q, v, t, 1e-3, method="euler")
+    np.testing.assert_allclose(v1, v2, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(q1, q2, rtol=0, atol=1e-12)

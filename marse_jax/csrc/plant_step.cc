@@ -507,7 +507,8 @@ void inverse_dynamics(const T* P, const T* q, const T* qd, const T* qdd, T* tau)
   Link<T> L[kN];
   links_of(A, q, L);
   bias(L, qd, A.g, tau, qdd);
-  for (int i = 0; i < kN; ++i) tau[i] += A.arm[i] * qdd[i];
+  for (int i = 0; i < kN; ++i)
+    if (A.arm[i] != 0) tau[i] += A.arm[i] * qdd[i];  // (not 0 * inf = nan in a diverging rollout)
 }
 
 template <typename T>
@@ -517,7 +518,8 @@ void inverse_dynamics_vjp(const T* P, const T* q, const T* qd, const T* qdd, con
   Link<T> L[kN];
   links_of(A, q, L);
   rnea_grad(L, qd, qdd, A.g, lam, qb, qdb, qddb);
-  for (int i = 0; i < kN; ++i) qddb[i] += A.arm[i] * lam[i];
+  for (int i = 0; i < kN; ++i)
+    if (A.arm[i] != 0) qddb[i] += A.arm[i] * lam[i];
 }
 
 // The leading dimensions of the results are the batch; an operand has each of them or 1 there
