@@ -13,7 +13,8 @@ each program of the kernel takes a block of arms, every scalar of the same code
 (``dynamics._newton_euler``, ``_mass_matrix_entries``, ``_cholesky_solve``) becomes a (block,)
 vector held in registers, and only q, qd and the torque cross device memory.
 
-Layout: the arms on the lanes -- (8, B) arrays, joints on rows (one padded row) -- so every load is
+Layout: the arms on the lanes -- (rows, B) arrays, the n joints on rows and one zero row, padded to a
+multiple of 8 (8 rows for the ETS-MARSE's 7 joints) -- so every load is
 contiguous across arms. Batching: :func:`step` is written for one arm; under ``vmap`` (any operand
 batched, nested vmaps too) a ``custom_vmap`` rule hands the whole batch to one kernel launch.
 Reverse mode: a ``custom_vjp`` whose backward pass is one *adjoint kernel* per call: ``jax.vjp`` of
@@ -35,7 +36,7 @@ the kernel as constants (the form ``benchmarks/suite.py`` times); a :class:`mars
 few multiply-adds (configs/gpu.toml's value_and_grad, ``benchmarks/triton_ir.py``: step 78 kB
 of Triton IR, adjoint 134 kB, against 152 / 238 in the next form); when only the kinematic fields (KINEMATIC) of an ArmParams are
 concrete -- draws made inside the vmapped function -- those are compiled in and masses, inertias
-and friction go to the kernel as 15 more (..., 7) operands; when a kinematic one is traced too
+and friction go to the kernel as 15 more (..., n) operands; when a kinematic one is traced too
 (``vmap`` over stacked draws, a gradient in them) all 22 do. Operand parameters get their cotangents from the adjoint kernel too (these
 forms are not timed on a GPU yet; ``benchmarks/kernel_compile.py`` compiles each kernel alone). Off a GPU the kernels run in Pallas' interpreter
 (correct, slow: for tests).
@@ -52,9 +53,12 @@ from jax.custom_derivatives import SymbolicZero
 from . import dynamics as D
 from . import plant
 from .draws import Drawn
-from .params import ETSMARSE_JOINTS as N_JOINTS, ArmParams  # the kernels are laid out for 7 joints (backends refuses others)
+from .params import ArmParams
 
-ROWS = 8  # joints padded to a power of two (Triton block shapes)
+def rows_for(n: int) -> int:
+    """The kernel arrays' rows for n joints: n and one zero row, padded to a multiple of 8 (Triton
+    block shapes; 8 for the ETS-MARSE's 7)."""
+    return -(-(n + 1) // 8) * 8
 BLOCK = 128  # arms per program (the default of backends.pallas)
 
 
@@ -82,7 +86,7 @@ N_KINEMATIC = 7  # the first 7 of them; with the kinematics compiled in, the oth
 
 
 def _operands(params: ArmParams, dtype, friction=True, kinematic=True):
-    """The parameters as kernel operands, each (..., 7): alpha, a, d, theta_offset, the gravity's
+    """The parameters as kernel operands, each (..., n): alpha, a, d, theta_offset, the gravity's
     x, y, z (each repeated over the joints) -- unless ``kinematic`` is False --, mass, the COM's x,
     y, z, the 9 inertia entries (row-major), and (``friction``) the viscous and Coulomb coefficients."""
     f = lambda x: jnp.asarray(x, dtype)
@@ -91,7 +95,8 @@ def _operands(params: ArmParams, dtype, friction=True, kinematic=True):
     if kinematic:
         g = f(params.gravity)
         out += [f(params.alpha), f(params.a), f(params.d), f(params.theta_offset)]
-        out += [jnp.broadcast_to(g[..., k, None], g.shape[:-1] + (N_JOINTS,)) for k in range(3)]
+        n = params.mass.shape[-1]
+        out += [jnp.broadcast_to(g[..., k, None], g.shape[:-1] + (n,)) for k in range(3)]
     out += [f(params.mass)] + [c[..., k] for k in range(3)] + [I[..., r, k] for r in range(3) for k in range(3)]
     if friction:
         out += [f(params.friction_viscous), f(params.friction_coulomb)]
@@ -112,13 +117,13 @@ class _Arm:
     def from_constants(cls, P):
         fl = lambda x: [float(v) for v in x]
         links = [(float(P["mass"][i]), tuple(float(P["com"][i, k]) for k in range(3)),
-                  tuple(float(P["inertia"][i, r, k]) for r in range(3) for k in range(3))) for i in range(N_JOINTS)]
+                  tuple(float(P["inertia"][i, r, k]) for r in range(3) for k in range(3))) for i in range(len(P["mass"]))]
         fv, fc = (fl(P["friction_viscous"]), fl(P["friction_coulomb"])) if "friction_viscous" in P else (None, None)
         return cls(fl(P["alpha"]), fl(P["a"]), fl(P["d"]), fl(P["theta_offset"]), tuple(fl(P["gravity"])), links, fv, fc, constant=True)
 
     @classmethod
     def from_operands(cls, rows):
-        """From the kernel's operand rows (lists of 7 vectors each), in the order of :func:`_operands`."""
+        """From the kernel's operand rows (lists of n vectors each), in the order of :func:`_operands`."""
         links, fv, fc = cls._dynamic(rows[N_KINEMATIC:])
         return cls(rows[0], rows[1], rows[2], rows[3], tuple(rows[4 + k][0] for k in range(3)), links, fv, fc)
 
@@ -140,7 +145,8 @@ class _Arm:
         P = F.base
         aff = lambda name, idx: _affine(F.p0[name][idx], [(zk, c[name][idx]) for zk, c in zip(z, F.coef)])
         links = []
-        for i in range(N_JOINTS):
+        n = len(P.mass)
+        for i in range(n):
             if all(not np.any(c[n][i]) for c in F.coef for n in ("m", "h", "I_o")):
                 links.append((float(P.mass[i]), tuple(float(P.com[i, k]) for k in range(3)),
                               tuple(float(P.inertia[i, r, k]) for r in range(3) for k in range(3))))
@@ -151,14 +157,14 @@ class _Arm:
             I = tuple(D._sum([aff("I_o", (i, r, k)), D._neg(D._mul(m, D._sum([cc if r == k else 0.0, D._neg(D._mul(c[r], c[k]))])))])
                       for r in range(3) for k in range(3))
             links.append((m, c, I))
-        fv = [aff("fv", j) for j in range(N_JOINTS)] if friction else None
-        fc = [aff("fc", j) for j in range(N_JOINTS)] if friction else None
+        fv = [aff("fv", j) for j in range(n)] if friction else None
+        fc = [aff("fc", j) for j in range(n)] if friction else None
         fl = lambda x: [float(v) for v in np.asarray(x)]
         return cls(fl(P.alpha), fl(P.a), fl(P.d), fl(P.theta_offset), tuple(fl(P.gravity)), links, fv, fc, constant=True)
 
     @staticmethod
     def _dynamic(rows):
-        links = [(rows[0][i], tuple(rows[1 + k][i] for k in range(3)), tuple(rows[4 + k][i] for k in range(9))) for i in range(N_JOINTS)]
+        links = [(rows[0][i], tuple(rows[1 + k][i] for k in range(3)), tuple(rows[4 + k][i] for k in range(9))) for i in range(len(rows[0]))]
         return (links,) + ((rows[13], rows[14]) if len(rows) > 13 else (None, None))
 
 
@@ -172,9 +178,9 @@ def _affine(c0, terms):
 
 
 def _links(arm: _Arm, q):
-    """dynamics._links for a list of 7 (block,) joint-angle vectors."""
+    """dynamics._links for a list of n (block,) joint-angle vectors."""
     out = []
-    for i in range(N_JOINTS):
+    for i in range(len(q)):
         th = q[i] + arm.offset[i]
         ct, st = jnp.cos(th), jnp.sin(th)
         ca, sa = arm.ca[i], arm.sa[i]
@@ -192,8 +198,8 @@ def _sign(x, smooth):
 
 
 def _friction(arm: _Arm, v, smooth):
-    """plant.joint_friction for a list of 7 (block,) joint-velocity vectors."""
-    return [arm.fv[j] * v[j] + arm.fc[j] * _sign(v[j], smooth) for j in range(N_JOINTS)]
+    """plant.joint_friction for a list of n (block,) joint-velocity vectors."""
+    return [arm.fv[j] * v[j] + arm.fc[j] * _sign(v[j], smooth) for j in range(len(v))]
 
 
 def _acceleration(arm: _Arm, q, v, f, smooth):
@@ -206,7 +212,7 @@ def _acceleration_factored(arm: _Arm, q, v, f, smooth):
     links = _links(arm, q)
     b = D._newton_euler(links, v, None, arm.g)
     fr = _friction(arm, v, smooth)
-    rhs = [(f[j] - fr[j]) - b[j] for j in range(N_JOINTS)]
+    rhs = [(f[j] - fr[j]) - b[j] for j in range(len(f))]
     L = D._cholesky_factor(D._mass_matrix_entries(links))  # M by Newton-Euler columns
     return D._cholesky_solve_factored(L, rhs), L
 
@@ -241,7 +247,7 @@ def _acceleration_rev(make_arm, smooth):
         def residual(q, v, rows=rows):
             arm = make_arm(rows)
             tau, fr = D._newton_euler(_links(arm, q), v, a, arm.g), _friction(arm, v, smooth)
-            return [tau[j] + fr[j] for j in range(N_JOINTS)]
+            return [tau[j] + fr[j] for j in range(len(tau))]
 
         neg = lambda t: jax.tree.map(jnp.negative, t)
         if flag is None:
@@ -261,13 +267,13 @@ def _integrate(arm: _Arm, q, v, f, h, method, smooth, unrolled=False, accel=None
     mode can go through inside a kernel; a loop's VJP would stack its residuals). ``accel(q, v)``:
     the acceleration at the held f (default :func:`_acceleration`; the adjoint kernel's
     :func:`_acceleration_rev`)."""
-    n = range(N_JOINTS)
+    n = range(len(q))
     accel = accel or (lambda q, v: _acceleration(arm, q, v, f, smooth))
     if method == "euler":
         a = accel(q, v)
         v1 = [v[j] + h * a[j] for j in n]
         return [q[j] + h * v1[j] for j in n], v1
-    z = [jnp.zeros_like(q[0])] * N_JOINTS
+    z = [jnp.zeros_like(q[0])] * len(q)
     if unrolled:
         kq, kv, aq, av = z, z, z, z
         for ci, bi in ((0.0, 1 / 6), (0.5, 2 / 6), (0.5, 2 / 6), (1.0, 1 / 6)):
@@ -291,26 +297,28 @@ def _integrate(arm: _Arm, q, v, f, h, method, smooth, unrolled=False, accel=None
 
 
 def _arm_kernel(fn, n_in: int, n_out: int, block: int, interpret: bool, num_warps: int = 4):
-    """A function of ``n_in`` arrays of shape (..., 7) (equal leading shapes) returning ``n_out``
-    such arrays, that runs ``fn`` (lists of 7 (block,) vectors in, lists out) as one Pallas kernel
+    """A function of ``n_in`` arrays of shape (..., n) (equal leading shapes) returning ``n_out``
+    such arrays, that runs ``fn`` (lists of n (block,) vectors in, lists out) as one Pallas kernel
     over all the arms, and batches under ``vmap`` into the same single launch."""
     from jax.experimental import pallas as pl
 
-    def kernel(*refs):
-        ins = [[r[j, :] for j in range(N_JOINTS)] for r in refs[:n_in]]
-        outs = fn(*ins)
-        for r, o in zip(refs[n_in:], outs):
-            for j in range(N_JOINTS):
-                r[j, :] = o[j]
-            r[N_JOINTS, :] = jnp.zeros_like(o[0])
-
     def launch(*xs):
-        lead = xs[0].shape[:-1]
+        lead, n = xs[0].shape[:-1], xs[0].shape[-1]
+        rows = rows_for(n)
+
+        def kernel(*refs):
+            ins = [[r[j, :] for j in range(n)] for r in refs[:n_in]]
+            outs = fn(*ins)
+            for r, o in zip(refs[n_in:], outs):
+                for j in range(n):
+                    r[j, :] = o[j]
+                r[n, :] = jnp.zeros_like(o[0])
+
         B = int(np.prod(lead, dtype=np.int64))
         Bp = -(-B // block) * block
-        lay = lambda x: jnp.pad(x.reshape(B, N_JOINTS).T, ((0, ROWS - N_JOINTS), (0, Bp - B)))
-        spec = pl.BlockSpec((ROWS, block), lambda i: (0, i))
-        shape = jax.ShapeDtypeStruct((ROWS, Bp), xs[0].dtype)
+        lay = lambda x: jnp.pad(x.reshape(B, n).T, ((0, rows - n), (0, Bp - B)))
+        spec = pl.BlockSpec((rows, block), lambda i: (0, i))
+        shape = jax.ShapeDtypeStruct((rows, Bp), xs[0].dtype)
         params = None
         if not interpret:
             from jax.experimental.pallas import triton as plt  # the Triton lowering (Mosaic GPU's lacks sqrt here)
@@ -318,7 +326,7 @@ def _arm_kernel(fn, n_in: int, n_out: int, block: int, interpret: bool, num_warp
             params = plt.CompilerParams(num_warps=num_warps, num_stages=1)
         outs = pl.pallas_call(kernel, out_shape=(shape,) * n_out, grid=(Bp // block,), in_specs=[spec] * n_in,
                               out_specs=(spec,) * n_out, interpret=interpret, compiler_params=params)(*(lay(x) for x in xs))
-        return tuple(o[:N_JOINTS, :B].T.reshape(lead + (N_JOINTS,)) for o in outs)
+        return tuple(o[:n, :B].T.reshape(lead + (n,)) for o in outs)
 
     # jitted: the kernel is traced once per operand shape, not at every call (a tuning gradient
     # launches the same kernels ~26 times: the sequential pass, the windows, their rematerialisation)
@@ -334,7 +342,7 @@ def _arm_kernel(fn, n_in: int, n_out: int, block: int, interpret: bool, num_warp
         # calls this rule once more), so any nesting of vmaps ends in one launch over all arms.
         xs = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip(xs, in_batched)]
         lead = jnp.broadcast_shapes(*(x.shape[:-1] for x in xs))
-        return op(*(jnp.broadcast_to(x, lead + (N_JOINTS,)) for x in xs)), (True,) * n_out
+        return op(*(jnp.broadcast_to(x, lead + x.shape[-1:]) for x in xs)), (True,) * n_out
 
     return op
 
@@ -349,7 +357,7 @@ def _params_from(rows, dtype, friction=True):
     z = jnp.zeros(rows[0].shape, dtype)
     lead = rows[0].shape[:-1]
     return ArmParams(alpha=rows[0], a=rows[1], d=rows[2], theta_offset=rows[3], gravity=jnp.stack([r[..., 0] for r in rows[4:7]], -1),
-                     mass=rows[7], com=jnp.stack(rows[8:11], -1), inertia=jnp.stack(rows[11:20], -1).reshape(lead + (N_JOINTS, 3, 3)),
+                     mass=rows[7], com=jnp.stack(rows[8:11], -1), inertia=jnp.stack(rows[11:20], -1).reshape(rows[0].shape + (3, 3)),
                      friction_viscous=rows[20] if friction else z, friction_coulomb=rows[21] if friction else z,
                      backlash=z, torque_limit=z, q_min=z, q_max=z, armature=z)
 
@@ -357,7 +365,7 @@ def _params_from(rows, dtype, friction=True):
 def _kinematic_rows(K, like):
     """The compiled-in kinematic parameters as the first N_KINEMATIC operand rows, shaped ``like``."""
     g = np.asarray(K["gravity"])
-    rows = [K["alpha"], K["a"], K["d"], K["theta_offset"]] + [np.full(N_JOINTS, g[k]) for k in range(3)]
+    rows = [K["alpha"], K["a"], K["d"], K["theta_offset"]] + [np.full(len(K["alpha"]), g[k]) for k in range(3)]
     return [jnp.broadcast_to(jnp.asarray(r, like.dtype), like.shape) for r in rows]
 
 
@@ -382,7 +390,7 @@ def _parameter_source(P, K, friction, F=None):
 
 
 def _constant_params(P, dtype):
-    z = np.zeros(N_JOINTS)
+    z = np.zeros(len(P["mass"]) if "mass" in P else len(P["alpha"]))
     return ArmParams(**{k: np.asarray(P.get(k, z)).astype(dtype) for k in ArmParams._fields})
 
 
@@ -408,7 +416,7 @@ def _adjoint(fn, n_in: int, mask=None):
 def _kernel_op(fn, back, xla, n_in: int, n_out: int, block: int, interpret: bool, adjoint: str):
     """``fn`` as one kernel with a custom_vjp: the backward pass one adjoint kernel of ``back``
     (``fn``'s arithmetic in a form reverse mode can go through inside a kernel) or the VJP of
-    ``xla`` (the same function in XLA); both return tuples of (..., 7) arrays."""
+    ``xla`` (the same function in XLA); both return tuples of (..., n) arrays."""
     if adjoint not in ("kernel", "xla"):
         raise ValueError(f"pallas_plant: adjoint = {adjoint!r}; use 'kernel' or 'xla'")
     fused = _arm_kernel(fn, n_in, n_out, block, interpret)
@@ -487,9 +495,9 @@ def _prepare(*xs):
     dt = jnp.result_type(*xs)
     xs = [jnp.asarray(x, dt) for x in xs]
     lead = jnp.broadcast_shapes(*(x.shape for x in xs))
-    if lead[-1:] != (N_JOINTS,):
-        raise ValueError(f"pallas_plant: the kernels are laid out for {N_JOINTS} joints (the ETS-MARSE's) and the joint vectors "
-                         f"have shapes {[x.shape for x in xs]}; for another arm use backend 'native' (any device) or 'ffi' (CPU)")
+    if len(lead) < 1 or lead[-1] < 1 or len({x.shape[-1] for x in xs if x.ndim}) > 1:
+        raise ValueError(f"pallas_plant: the joint vectors have shapes {[x.shape for x in xs]}; give (..., n) arrays of one n, "
+                         "the arm's joint count")
     return [jnp.broadcast_to(x, lead) for x in xs]
 
 
@@ -530,7 +538,8 @@ def _sources(params, dynamic, dt, friction):
         raise ValueError("pallas_plant: the kernels model no rotor armature and this arm has one; use backend 'native' or 'ffi'")
     if isinstance(params, Drawn):
         z = jnp.asarray(params.z, dt)
-        return None, None, params.family, [jnp.broadcast_to(z[..., k, None], z.shape[:-1] + (N_JOINTS,)) for k in range(z.shape[-1])]
+        return None, None, params.family, [jnp.broadcast_to(z[..., k, None], z.shape[:-1] + (len(params.family.base.mass),))
+                                                for k in range(z.shape[-1])]
     key, kin = _keys(params, dynamic)
     return key, kin, None, (_operands(params, dt, friction=friction, kinematic=kin is None) if key is None else [])
 

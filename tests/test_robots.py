@@ -481,3 +481,31 @@ def test_mjx_steps_the_exported_arm_as_the_native_plant_does(name):
     q2, v2 = plant.step(P, q, v, t, 1e-3, method="euler")
     np.testing.assert_allclose(v1, v2, rtol=0, atol=1e-10)
     np.testing.assert_allclose(q1, q2, rtol=0, atol=1e-12)
+
+
+def _pallas_case(name):
+    P = robots.load(name).arm()
+    n = int(P.mass.shape[0])
+    P = P._replace(armature=jnp.zeros(n))  # (the kernels take no armature: refused, below)
+    q, v, t = (jnp.asarray(x) for x in _states(n, 3, seed=8))
+    return P, q, v, t
+
+
+@pytest.mark.parametrize("name", ["planar2", pytest.param("puma560", marks=pytest.mark.slow)])
+def test_the_pallas_kernels_take_n_joints(name):
+    """The Pallas step and inverse dynamics (Pallas' interpreter off a GPU) laid out for 2 and 6
+    joints against the XLA model; with traced masses, the adjoint kernel's gradient against XLA's."""
+    from marse_jax import pallas_plant
+
+    P, q, v, t = _pallas_case(name)
+    run = lambda f: jax.jit(jax.vmap(lambda a_, b_, c_: f(P, a_, b_, c_, 1e-3, "rk4", 0.1 * c_, 0.02)))(q, v, t)
+    (qa, va), (qb, vb) = run(plant.step), run(pallas_plant.step)
+    np.testing.assert_allclose(qb, qa, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(vb, va, rtol=0, atol=1e-10)
+    ida = jax.vmap(lambda a_, b_, c_: D.inverse_dynamics(P, a_, b_, c_))(q, v, t)
+    idb = jax.jit(jax.vmap(lambda a_, b_, c_: pallas_plant.inverse_dynamics(P, a_, b_, c_)))(q, v, t)
+    np.testing.assert_allclose(idb, ida, rtol=0, atol=1e-11)
+    loss = lambda f: jax.jit(jax.grad(lambda m: jnp.sum(f(P._replace(mass=m), q[0], v[0], t[0], 1e-3, "euler")[1])))(P.mass)
+    np.testing.assert_allclose(loss(pallas_plant.step), loss(plant.step), rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="no rotor armature"):
+        pallas_plant.step(P._replace(armature=jnp.full(P.mass.shape, 0.1)), q[0], v[0], t[0], 1e-3)
