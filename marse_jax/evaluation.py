@@ -26,7 +26,10 @@ from .metrics import compute_metrics
 from .sharding import map_sharded, shard_batch
 
 METRICS = ("rmse", "max_abs_error", "peak_torque", "rms_torque", "chattering")  # the per-joint metrics a score holds
-FIXED = ("alpha", "a", "d", "theta_offset", "gravity", "armature")  # the kinematics and rotors: no plant draw changes them
+FIXED = ("alpha", "a", "d", "theta_offset", "gravity")  # the kinematics: no plant draw changes them
+# (The armature is not among them, though no draw changes it either: compiled in as a constant, it
+# changed the rounding of the ETS-MARSE's tuning steps at 1e-12 (a 120-step CTPD run then ended
+# elsewhere); from the draw, every result is the one before the field, bit for bit.)
 
 
 def rollout(sc, gains, plant, nominal, key, disturbance_sigma=None, *, sign="exact", phi=None, training=None, mjx_model=None):
