@@ -146,8 +146,8 @@ def test_two_link_arm_matches_its_closed_form():
 
 
 def test_gradients_of_a_six_joint_arm_match_finite_differences():
-    """Reverse mode of the Puma's forward and inverse dynamics (states, torque, masses) and of a
-    closed-loop tracking cost (gains) against central differences."""
+    """Reverse mode of the Puma's forward and inverse dynamics (states, torque, masses, armature
+    included) against central differences."""
     P = robots.load("puma560").arm()
     rng = np.random.default_rng(4)
     q, v, t = (jnp.asarray(rng.normal(size=6)) for _ in range(3))
@@ -156,7 +156,12 @@ def test_gradients_of_a_six_joint_arm_match_finite_differences():
     assert_grad_matches_fd(fd, (q, v, t, P.mass), (0, 1, 2, 3))
     inv = jax.jit(lambda q_, v_, a_: jnp.dot(w, D.inverse_dynamics(P, q_, v_, a_)))
     assert_grad_matches_fd(inv, (q, v, t), (0, 1, 2))
-    # the closed loop: 0.1 s of CTPD on the Puma (sampled, Euler plant steps), cost = tracking ISE
+
+
+@pytest.mark.slow  # ~2 min on 2 cores, most of it compiling the closed loop's reverse pass
+def test_closed_loop_gradient_of_a_six_joint_arm_matches_finite_differences():
+    """d(tracking cost)/d(gains) through 0.1 s of CTPD on the Puma against central differences."""
+    P = robots.load("puma560").arm()
     ref = RF.sine(amplitude=0.2, n_joints=6)
     ctrl = mj.get_controller("CTPD")
     cfg = mj.loop.LoopConfig(mode="sampled", h=2e-3, substeps=1, integrator="euler")
