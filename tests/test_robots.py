@@ -514,3 +514,23 @@ def test_the_pallas_kernels_take_n_joints(name):
     np.testing.assert_allclose(loss(pallas_plant.step), loss(plant.step), rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="no rotor armature"):
         pallas_plant.step(P._replace(armature=jnp.full(P.mass.shape, 0.1)), q[0], v[0], t[0], 1e-3)
+
+
+@pytest.mark.slow  # ~2 min on 2 cores
+def test_a_small_study_runs_on_the_puma(tmp_path):
+    """marse-study --config configs/study_puma560.toml at a tiny budget: it writes its summary with
+    six-joint rows for every law and set, and its report names the Puma and says it carries no person."""
+    import json
+
+    out = tmp_path / "study"
+    r = subprocess.run([sys.executable, "-m", "marse_jax.cli.study", "--config", os.path.join(ROOT, "configs", "study_puma560.toml"),
+                        "--out", str(out), "--quiet", "--set", "train.steps=2", "train.seeds=2", "scenario.duration=0.3",
+                        "study.validation_draws=2", "study.test_draws=3", "study.stress_draws=2", "study.tuning_seeds=[0]"],
+                       capture_output=True, text=True, timeout=900, env=_env(), cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["controllers"]) == {"CTPD", "SMC", "NCFPIDSMC"}
+    assert all(len(c["rmse_per_joint"]) == 6 for c in s["controllers"].values())
+    text = (out / "README.md").read_text()
+    assert "on the Puma 560" in text and "carries no person" in text
+    assert C.load_gain_file(str(out / "gains" / "NCFPIDSMC.toml"), 6)[0] == "NCFPIDSMC"
