@@ -491,7 +491,16 @@ def _id(arm: _Arm, q, v, a):
     return D._newton_euler(_links(arm, q), v, a, arm.g)
 
 
-def _prepare(*xs):
+def _joints(params) -> int:
+    """The joint count of the parameters (an ArmParams or a draws.Drawn)."""
+    return int(np.shape((params.family.base if isinstance(params, Drawn) else params).mass)[-1])
+
+
+def _prepare(n, *xs):
+    """The operands broadcast to one shape (..., n), ``n`` the arm's joint count; else ValueError."""
+    if any(np.ndim(x) and np.shape(x)[-1] != n for x in xs):
+        raise ValueError(f"pallas_plant: the joint vectors have shapes {[np.shape(x) for x in xs]} and the arm {n} joints; "
+                         f"give (..., {n}) arrays")
     dt = jnp.result_type(*xs)
     xs = [jnp.asarray(x, dt) for x in xs]
     lead = jnp.broadcast_shapes(*(x.shape for x in xs))
@@ -513,7 +522,7 @@ def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_
     if method not in plant.METHODS:
         raise ValueError(f"step: method={method!r} is not one of {plant.METHODS}")
     key, kin, fam, rows = _sources(params, DYNAMIC, jnp.result_type(q, qd, tau), friction=True)
-    q, qd, tau, external, *rows = _prepare(q, qd, tau, external, *rows)
+    q, qd, tau, external, *rows = _prepare(_joints(params), q, qd, tau, external, *rows)
     op = _step_op(key, kin, fam, float(h), method, float(friction_smooth), int(block), _interpret(interpret), adjoint)
     return op(q, qd, tau - external, *rows)
 
@@ -521,7 +530,7 @@ def step(params: ArmParams, q, qd, tau, h, method="rk4", external=0.0, friction_
 def inverse_dynamics(params: ArmParams, q, qd, qdd, *, block=BLOCK, interpret=None, adjoint="kernel"):
     """:func:`marse_jax.dynamics.inverse_dynamics` (tau = M qdd + C qd + G, eq 2) as one Pallas kernel."""
     key, kin, fam, rows = _sources(params, ("mass", "com", "inertia"), jnp.result_type(q, qd, qdd), friction=False)
-    q, qd, qdd, *rows = _prepare(q, qd, qdd, *rows)
+    q, qd, qdd, *rows = _prepare(_joints(params), q, qd, qdd, *rows)
     return _id_op(key, kin, fam, int(block), _interpret(interpret), adjoint)(q, qd, qdd, *rows)
 
 

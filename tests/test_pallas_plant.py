@@ -172,7 +172,7 @@ def test_rollout_with_pallas_backend_equals_native():
     c, d = drawn("native"), drawn("pallas")
     np.testing.assert_allclose(d.q, c.q, atol=1e-10)
     assert float(jnp.max(jnp.abs(c.q - a.q))) > 1e-4  # the draws changed the plant
-    with pytest.raises(ValueError, match="end in 7"):
+    with pytest.raises(ValueError, match="the arm 7 joints"):
         pallas_plant.step(p, jnp.zeros(6), jnp.zeros(6), jnp.zeros(6), 1e-3)
 
 
